@@ -1,0 +1,135 @@
+"""``oracle-ask``: ask a running answerer for feedback by hand, one query of each type.
+
+It plays a few random steps in its own copy of the environment, cuts segments with their
+start-state snapshots, sends one query per type and prints the answers in words.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import uuid
+from collections.abc import Sequence
+
+import numpy as np
+import zenoh
+
+from oracle_server.client import FeedbackClient, NoAnswererError
+from oracle_server.simulator import make_simulator
+from oracle_server.transport import zenoh_config
+from protocol import (
+    ComparisonQuery,
+    CorrectionQuery,
+    CorrectionReply,
+    DemonstrationQuery,
+    DescriptionQuery,
+    DescriptivePreferenceQuery,
+    ErrorReply,
+    FeedbackType,
+    Query,
+    RatingQuery,
+    Reply,
+    Segment,
+)
+
+
+def random_segments(env_id: str, n: int, length: int, seed: int) -> list[Segment]:
+    """``n`` segments of random behaviour, each starting a few steps into its own episode."""
+    sim = make_simulator(env_id)
+    sim.action_space.seed(seed)
+    rng = np.random.default_rng(seed)
+    segments: list[Segment] = []
+    while len(segments) < n:
+        obs = sim.reset(seed=int(rng.integers(2**31)))
+        for _ in range(int(rng.integers(0, 20))):
+            obs, _, terminated, truncated = sim.step(sim.action_space.sample())
+        start, observations, actions = sim.snapshot(), [], []
+        for _ in range(length):
+            action = sim.action_space.sample()
+            observations.append(obs)
+            actions.append(action)
+            obs, _, terminated, truncated = sim.step(action)
+            if terminated or truncated:
+                break
+        segments.append(Segment(observations=np.stack(observations), actions=np.stack(actions), start=start))
+    return segments
+
+
+def one_query_per_type(env_id: str, segments: Sequence[Segment], prefix: str) -> list[Query]:
+    """One query of each of the six types about ``segments`` (at least two)."""
+    a, b = segments[0], segments[1]
+    ids = (f"{prefix}-{t.value}" for t in FeedbackType)
+    return [
+        RatingQuery(next(ids), env_id, segments=(a, b)),
+        ComparisonQuery(next(ids), env_id, pairs=((a, b),)),
+        DemonstrationQuery(next(ids), env_id, starts=(a.start,), horizon=len(a)),
+        CorrectionQuery(next(ids), env_id, segments=(a,)),
+        DescriptionQuery(next(ids), env_id, segments=(a,)),
+        DescriptivePreferenceQuery(next(ids), env_id, pairs=((a, b),)),
+    ]
+
+
+def describe(reply: Reply | ErrorReply) -> str:
+    """The answer in words."""
+    if isinstance(reply, ErrorReply):
+        return f"error {reply.code.value}: {reply.message}"
+    if isinstance(reply, CorrectionReply):
+        c = reply.corrections[0]
+        if c is None:
+            return "skipped"
+        return "no better behaviour found" if c.segment is None else f"a corrected segment of {len(c.segment)} steps"
+    fields = ("ratings", "preferences", "demonstrations", "descriptions")
+    items = next(getattr(reply, f) for f in fields if hasattr(reply, f))
+    words = []
+    for item in items:
+        if item is None:
+            words.append("skipped")
+        elif isinstance(item, Segment):
+            words.append(f"a demonstration of {len(item)} steps")
+        elif hasattr(item, "clusters"):
+            words.append(f"{len(item.clusters)} clusters, region reward {item.reward:.3f}")
+        elif hasattr(item, "first"):
+            words.append(
+                f"{item.preference.value} (region rewards {item.first.reward:.3f} vs {item.second.reward:.3f})"
+            )
+        else:
+            words.append(str(getattr(item, "value", item)))
+    return ", ".join(words)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="oracle-ask", description="Ask a running oracle one query of each type.")
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--connect", action="append", default=None, help="default tcp/127.0.0.1:7447")
+    parser.add_argument("--namespace", default="rlhf")
+    parser.add_argument("--answerer", default=None, help="answerer id (default: any live one)")
+    parser.add_argument("--length", type=int, default=50, help="segment length")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--wait", type=float, default=10.0, help="seconds to wait for an answerer to appear")
+    args = parser.parse_args(argv)
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    segments = random_segments(args.env, 2, args.length, args.seed)
+    with zenoh.open(zenoh_config("peer", connect=connect)) as session:
+        client = FeedbackClient(session, args.env, args.namespace)
+        deadline = time.monotonic() + args.wait
+        while True:
+            try:
+                answerer = args.answerer or client.pick(FeedbackType.RATING)
+                break
+            except NoAnswererError:
+                if time.monotonic() > deadline:
+                    print(f"oracle-ask: no answerer for {args.env} on {', '.join(connect)}", file=sys.stderr)
+                    return 1
+                time.sleep(0.2)
+        print(f"asking {answerer} about {args.env} (two random segments of up to {args.length} steps)")
+        for query in one_query_per_type(args.env, segments, f"ask-{uuid.uuid4().hex[:6]}"):
+            started = time.perf_counter()
+            reply = client.ask(query, answerer)
+            elapsed = (time.perf_counter() - started) * 1e3
+            print(f"  {query.feedback_type.value:<23} {elapsed:7.1f} ms  {describe(reply)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

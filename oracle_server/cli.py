@@ -1,0 +1,173 @@
+"""``oracle-server --env Walker2d-v5``: the long-running oracle process."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+from oracle_server.config import OracleConfig, ServiceConfig
+from oracle_server.oracle import Oracle
+from oracle_server.service import OracleService
+from oracle_server.teacher import TeacherConfig
+from oracle_server.transport import zenoh_config
+
+log = logging.getLogger("oracle_server")
+
+EXIT_OK = 0
+EXIT_BAD_ARGUMENTS = 2
+EXIT_STARTUP_FAILED = 3
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="oracle-server",
+        description="Simulated human feedback of six types, served over Zenoh.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--env", required=True, help="environment id, e.g. Walker2d-v5")
+    parser.add_argument(
+        "--expert-dir",
+        type=Path,
+        default=None,
+        help="directory with <env>/*.zip expert checkpoints (without: no demonstrations/corrections)",
+    )
+    parser.add_argument(
+        "--state-dir",
+        type=Path,
+        default=Path("oracle_state"),
+        help="where calibration, rating bins and clusters persist",
+    )
+    teacher = parser.add_argument_group("simulated teacher")
+    teacher.add_argument("--beta", type=float, default=0.0, help="noise of the paper's model (one for all types)")
+    teacher.add_argument("--teacher-seed", type=int, default=0, help="with the query id, fixes every random draw")
+    teacher.add_argument(
+        "--equal-fraction",
+        type=float,
+        default=0.1,
+        help="pairs closer than this fraction of the return std are 'equal'",
+    )
+    teacher.add_argument(
+        "--rationality", type=float, default=None, help="B-Pref Boltzmann rationality (default: perfectly rational)"
+    )
+    teacher.add_argument("--myopia", type=float, default=1.0, help="B-Pref myopic discount (1: none)")
+    teacher.add_argument("--mistake-prob", type=float, default=0.0, help="B-Pref probability of a random answer")
+    teacher.add_argument(
+        "--skip-quantile", type=float, default=0.0, help="B-Pref: skip items valued below this quantile"
+    )
+    calibration = parser.add_argument_group("calibration and clusters")
+    calibration.add_argument("--calibration-steps", type=int, default=2000, help="steps from each calibration policy")
+    calibration.add_argument("--calibration-segments", type=int, default=100, help="segments from each policy")
+    calibration.add_argument(
+        "--rating-window", type=int, default=10_000, help="returns the rating bins follow (0: fixed)"
+    )
+    calibration.add_argument("--clusters", type=int, default=1000, help="k of the (state, action) k-means")
+    calibration.add_argument("--refit-every", type=int, default=20_000, help="new pairs between full re-fits")
+    network = parser.add_argument_group("network")
+    network.add_argument("--namespace", default="rlhf", help="key prefix of this deployment")
+    network.add_argument("--answerer-id", default=None, help="this process's id (default: oracle-<random>)")
+    network.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh mode")
+    network.add_argument(
+        "--listen", action="append", default=None, help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)"
+    )
+    network.add_argument("--connect", action="append", default=[], help="endpoint to connect to (repeatable)")
+    network.add_argument("--max-pending", type=int, default=64, help="queued queries before 'overloaded'")
+    parser.add_argument(
+        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="simulator worker processes (0: inline)"
+    )
+    parser.add_argument("--log-level", default="INFO")
+    return parser
+
+
+def configs_from_args(args: argparse.Namespace) -> tuple[OracleConfig, ServiceConfig]:
+    teacher = TeacherConfig(
+        beta=args.beta,
+        seed=args.teacher_seed,
+        equal_fraction=args.equal_fraction,
+        rationality=args.rationality,
+        myopia=args.myopia,
+        mistake_prob=args.mistake_prob,
+        skip_quantile=args.skip_quantile,
+    )
+    oracle = OracleConfig(
+        env_id=args.env,
+        expert_dir=args.expert_dir,
+        state_dir=args.state_dir,
+        teacher=teacher,
+        n_workers=args.workers,
+        calibration_steps=args.calibration_steps,
+        calibration_segments=args.calibration_segments,
+        rating_window=args.rating_window,
+        n_clusters=args.clusters,
+        refit_every=args.refit_every,
+    )
+    listen = tuple(args.listen) if args.listen is not None else ("tcp/127.0.0.1:7447",)
+    service = ServiceConfig(
+        answerer_id=args.answerer_id or f"oracle-{uuid.uuid4().hex[:8]}",
+        namespace=args.namespace,
+        mode=args.mode,
+        listen=listen,
+        connect=tuple(args.connect),
+        max_pending=args.max_pending,
+    )
+    return oracle, service
+
+
+def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: threading.Event) -> None:
+    """Run the oracle until ``stop`` is set, then shut down in order."""
+    started = time.perf_counter()
+    # Workers are spawned before the Zenoh session opens (see zenoh.md: fork after open hangs).
+    oracle = Oracle.create(oracle_config, service_config.answerer_id)
+    try:
+        with zenoh.open(zenoh_config(service_config.mode, service_config.listen, service_config.connect)) as session:
+            service = OracleService(oracle, service_config)
+            service.start(session)
+            log.info(
+                "ready in %.1f s: %s answers %s as %s on %s",
+                time.perf_counter() - started,
+                oracle_config.env_id,
+                ", ".join(t.value for t in oracle.feedback_types),
+                service_config.answerer_id,
+                ", ".join(service_config.listen or service_config.connect),
+            )
+            try:
+                while not stop.wait(service_config.status_period_s):
+                    oracle.save()
+            finally:
+                log.info("shutting down: no new queries, finishing those in flight")
+                service.stop()
+    finally:
+        oracle.close()
+        log.info("stopped")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        oracle_config, service_config = configs_from_args(args)
+    except ValueError as error:
+        print(f"oracle-server: {error}", file=sys.stderr)
+        return EXIT_BAD_ARGUMENTS
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        serve(oracle_config, service_config, stop)
+    except (ValueError, OSError, zenoh.ZError) as error:
+        log.error("could not start: %s", error)
+        return EXIT_STARTUP_FAILED
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""The expert ensemble: SB3 checkpoints (PPO or SAC) with their observation normalisation.
+
+Layout of an expert directory, per environment::
+
+    <expert_dir>/<env_id>/<name>.zip              experts (demonstrations, corrections, calibration)
+    <expert_dir>/<env_id>/<name>.obs_norm.npz     optional: mean, var, clip_obs, epsilon
+    <expert_dir>/<env_id>/checkpoints/<name>.zip  optional: checkpoints of rising quality (calibration)
+
+Normalisation is stored as a plain ``.npz`` (loaded with ``allow_pickle=False``) instead of SB3's
+pickled ``VecNormalize``. Expert ``.zip`` files are local, trusted files in SB3's standard format.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
+
+
+class ExpertLoadError(ValueError):
+    """An expert file is missing, malformed, or of an unsupported algorithm."""
+
+
+@dataclass(frozen=True)
+class ObsNormalization:
+    """SB3 ``VecNormalize`` observation statistics, applied as it does: clip((x - mean) / sqrt(var + eps))."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    clip_obs: float
+    epsilon: float
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs)
+
+    def save(self, path: Path) -> None:
+        np.savez(path, mean=self.mean, var=self.var, clip_obs=self.clip_obs, epsilon=self.epsilon)
+
+    @classmethod
+    def load(cls, path: Path) -> ObsNormalization:
+        with np.load(path, allow_pickle=False) as data:
+            return cls(
+                mean=data["mean"], var=data["var"], clip_obs=float(data["clip_obs"]), epsilon=float(data["epsilon"])
+            )
+
+
+def normalization_path(model_path: Path) -> Path:
+    return model_path.with_name(model_path.name.removesuffix(".zip") + ".obs_norm.npz")
+
+
+def detect_algorithm(path: Path) -> str:
+    """Tell PPO from SAC by the hyperparameters stored in the zip's ``data`` JSON."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as error:
+        raise ExpertLoadError(f"{path}: not an SB3 checkpoint ({error})") from None
+    if "target_entropy" in data:
+        return "sac"
+    if "n_epochs" in data and "clip_range" in data:
+        return "ppo"
+    raise ExpertLoadError(f"{path}: only PPO and SAC checkpoints are supported")
+
+
+@dataclass
+class Expert:
+    """One policy: acts deterministically on raw observations.
+
+    Attributes:
+        name: file name without ``.zip``.
+        path: the checkpoint.
+        algorithm: ``"ppo"`` or ``"sac"``.
+        gamma: the discount it was trained with (returns are discounted with it).
+    """
+
+    name: str
+    path: Path
+    algorithm: str
+    gamma: float
+    model: BaseAlgorithm
+    normalization: ObsNormalization | None
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        """Deterministic actions for a batch of raw observations ``(B, *obs_shape)``."""
+        obs = observations if self.normalization is None else self.normalization(observations)
+        actions, _ = self.model.predict(obs.astype(np.float32), deterministic=True)
+        return np.asarray(actions)
+
+
+def load_expert(path: Path) -> Expert:
+    """Load one checkpoint (and its normalisation, if present) on the CPU."""
+    if not path.is_file():
+        raise ExpertLoadError(f"{path}: no such expert file")
+    algorithm = detect_algorithm(path)
+    model = ALGORITHMS[algorithm].load(path, device="cpu")
+    norm_path = normalization_path(path)
+    normalization = ObsNormalization.load(norm_path) if norm_path.is_file() else None
+    return Expert(
+        name=path.name.removesuffix(".zip"),
+        path=path,
+        algorithm=algorithm,
+        gamma=float(model.gamma),  # type: ignore[attr-defined]
+        model=model,
+        normalization=normalization,
+    )
+
+
+@dataclass(frozen=True)
+class ExpertFiles:
+    """Where an environment's experts and checkpoints lie on disk."""
+
+    experts: tuple[Path, ...]
+    checkpoints: tuple[Path, ...]
+
+    @classmethod
+    def find(cls, expert_dir: Path | None, env_id: str) -> ExpertFiles:
+        if expert_dir is None:
+            return cls((), ())
+        env_dir = expert_dir / env_id
+        return cls(
+            experts=tuple(sorted(env_dir.glob("*.zip"))),
+            checkpoints=tuple(sorted((env_dir / "checkpoints").glob("*.zip"))),
+        )
+
+    def fingerprint(self) -> str:
+        """A hash of names, sizes and contents' first bytes: changes when the experts change."""
+        digest = hashlib.sha256()
+        for path in (*self.experts, *self.checkpoints):
+            digest.update(path.name.encode())
+            digest.update(str(path.stat().st_size).encode())
+            with path.open("rb") as file:
+                digest.update(hashlib.sha256(file.read()).digest())
+        return digest.hexdigest()[:16]

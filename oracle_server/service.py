@@ -1,0 +1,223 @@
+"""The oracle as a Zenoh service: queryables per feedback type, feedback publication, status.
+
+Zenoh runs the callbacks of one queryable one at a time, so the callback only admits the query
+(or answers ``overloaded`` when ``max_pending`` are queued) and hands it to a thread pool; the
+threads decode, ask the ``Oracle`` (whose simulation runs in worker processes), reply, and
+publish the ``FeedbackRecord``. Shutdown is ordered: stop taking queries, finish those in flight,
+close the session, stop the workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, cast
+
+import numpy as np
+import zenoh
+
+from oracle_server.config import ServiceConfig
+from oracle_server.oracle import Oracle, OracleError
+from oracle_server.transport import MSGPACK
+from protocol import (
+    QUERY_TYPES,
+    AnswererStatus,
+    DecodeError,
+    ErrorCode,
+    ErrorReply,
+    FeedbackRecord,
+    FeedbackType,
+    Keys,
+    ProtocolError,
+    Query,
+    decode,
+    encode,
+)
+
+log = logging.getLogger(__name__)
+
+
+class ServiceStats:
+    """Counts and latencies of answered queries, per feedback type (thread-safe)."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self._lock = threading.Lock()
+        self._latencies: dict[str, deque[float]] = {t.value: deque(maxlen=window) for t in FeedbackType}
+        self.replies: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+
+    def record(self, feedback_type: FeedbackType, latency_s: float, error: ErrorCode | None) -> None:
+        with self._lock:
+            if error is None:
+                self.replies[feedback_type.value] += 1
+                self._latencies[feedback_type.value].append(latency_s)
+            else:
+                self.errors[error.value] += 1
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            latency = {
+                t: {"p50_ms": float(np.percentile(v, 50) * 1e3), "p99_ms": float(np.percentile(v, 99) * 1e3)}
+                for t, v in self._latencies.items()
+                if v
+            }
+            return {"replies": dict(self.replies), "errors": dict(self.errors), "latency": latency}
+
+
+class OracleService:
+    """Serves an ``Oracle`` on a Zenoh session.
+
+    Args:
+        oracle: answers the queries.
+        config: keys, queue bound and threads.
+    """
+
+    def __init__(self, oracle: Oracle, config: ServiceConfig) -> None:
+        self.oracle = oracle
+        self.config = config
+        self.keys = Keys(config.namespace)
+        self.env_id = oracle.config.env_id
+        self.stats = ServiceStats()
+        self.started_at = time.time()
+        self._threads = ThreadPoolExecutor(max_workers=config.n_threads, thread_name_prefix="answer")
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        self._entities: list[Any] = []
+        self._publishers: dict[FeedbackType, zenoh.Publisher] = {}
+
+    def start(self, session: zenoh.Session) -> None:
+        """Declare publishers, queryables, the status key and the liveliness token (last: once it is
+        visible, the answerer is ready)."""
+        aid = self.config.answerer_id
+        for feedback_type in self.oracle.feedback_types:
+            self._publishers[feedback_type] = session.declare_publisher(
+                self.keys.feedback(feedback_type), encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._entities.append(
+                session.declare_queryable(
+                    self.keys.query(self.env_id, feedback_type, aid),
+                    self._admitter(feedback_type),
+                    complete=True,
+                )
+            )
+        self._entities.append(
+            session.declare_queryable(self.keys.status(self.env_id, aid), self._on_status, complete=True)
+        )
+        self._entities.append(session.liveliness().declare_token(self.keys.alive(self.env_id, aid)))
+
+    def stop(self) -> None:
+        """Stop taking queries, then finish those in flight."""
+        for entity in reversed(self._entities):
+            entity.undeclare()
+        self._entities.clear()
+        self._threads.shutdown(wait=True)
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._publishers.clear()
+
+    # --- callbacks (Zenoh's threads: admit and hand over, nothing more) -------------------------
+
+    def _admitter(self, feedback_type: FeedbackType) -> Callable[[zenoh.Query], None]:
+        return lambda query: self._admit(feedback_type, query)
+
+    def _admit(self, feedback_type: FeedbackType, query: zenoh.Query) -> None:
+        received = time.perf_counter()
+        with self._pending_lock:
+            admitted = self._pending < self.config.max_pending
+            if admitted:
+                self._pending += 1
+        if not admitted:
+            self._reply_error(
+                query,
+                None,
+                feedback_type,
+                ErrorCode.OVERLOADED,
+                f"{self._pending} queries pending (limit {self.config.max_pending}); retry later",
+                received,
+            )
+            return
+        try:
+            self._threads.submit(self._serve, feedback_type, query, received)
+        except RuntimeError:  # shutting down
+            self._release()
+            self._reply_error(query, None, feedback_type, ErrorCode.OVERLOADED, "the oracle is shutting down", received)
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        with query:
+            status = AnswererStatus(
+                answerer=self.config.answerer_id,
+                env_id=self.env_id,
+                feedback_types=self.oracle.feedback_types,
+                started_at=self.started_at,
+                details={**self.oracle.status(), **self.stats.summary(), "pending": self._pending},
+            )
+            query.reply(query.key_expr, encode(status), encoding=MSGPACK)
+
+    # --- answering (pool threads) ---------------------------------------------------------------
+
+    def _serve(self, feedback_type: FeedbackType, query: zenoh.Query, received: float) -> None:
+        query_id: str | None = None
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            message = decode(payload)
+            query_id = getattr(message, "query_id", None)
+            expected = QUERY_TYPES[feedback_type]
+            if not isinstance(message, expected):
+                raise DecodeError(
+                    f"the {feedback_type.value} key takes {expected.__name__}, got {type(message).__name__}",
+                    code=ErrorCode.UNSUPPORTED_TYPE,
+                )
+            asked = cast(Query, message)
+            reply = self.oracle.answer(asked)
+            data = encode(reply)
+            query.reply(query.key_expr, data, encoding=MSGPACK)
+            latency = time.perf_counter() - received
+            self.stats.record(feedback_type, latency, None)
+            record = FeedbackRecord(
+                env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
+            )
+            self._publishers[feedback_type].put(encode(record))
+        except ProtocolError as error:
+            self._reply_error(query, error.query_id or query_id, feedback_type, error.code, error.message, received)
+        except OracleError as error:
+            self._reply_error(query, query_id, feedback_type, error.code, error.message, received)
+        except Exception as error:  # any other failure is ours: log it, answer, keep serving
+            log.exception("internal error answering a %s query", feedback_type.value)
+            self._reply_error(
+                query,
+                query_id,
+                feedback_type,
+                ErrorCode.INTERNAL,
+                f"internal error ({type(error).__name__}: {error}); logged by the oracle",
+                received,
+            )
+        finally:
+            query.drop()
+            self._release()
+
+    def _reply_error(
+        self,
+        query: zenoh.Query,
+        query_id: str | None,
+        feedback_type: FeedbackType,
+        code: ErrorCode,
+        message: str,
+        received: float,
+    ) -> None:
+        error = ErrorReply(query_id=query_id or "unknown", answerer=self.config.answerer_id, code=code, message=message)
+        try:
+            query.reply(query.key_expr, encode(error), encoding=MSGPACK)
+        except Exception:  # the asker may be gone; nothing else to do
+            log.warning("could not send a %s error reply", code.value, exc_info=True)
+        finally:
+            if code is ErrorCode.OVERLOADED:
+                query.drop()
+        self.stats.record(feedback_type, time.perf_counter() - received, code)
+
+    def _release(self) -> None:
+        with self._pending_lock:
+            self._pending -= 1

@@ -1,0 +1,80 @@
+"""Training a (small) PPO expert with checkpoints, in the layout the oracle loads.
+
+This is the stop-gap the demo and the tests use; shipped, full-strength experts for all ten
+environments come with their own command (experts-and-environments issue).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import VecNormalize
+
+from oracle_server.experts import ObsNormalization, normalization_path
+
+
+class _Checkpoints(BaseCallback):
+    """Saves the policy and its observation statistics every ``every`` steps."""
+
+    def __init__(self, directory: Path, every: int, prefix: str) -> None:
+        super().__init__()
+        self.directory, self.every, self.prefix = directory, every, prefix
+        self._next = every
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next += self.every
+            save_expert(self.model, self.directory / f"{self.prefix}_{self.num_timesteps:08d}.zip")
+        return True
+
+
+def save_expert(model: BaseAlgorithm, path: Path) -> None:
+    """Save a model and, if it trained on a ``VecNormalize``, its observation statistics beside it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    venv = model.get_env()
+    if isinstance(venv, VecNormalize):
+        obs_rms = venv.obs_rms
+        assert isinstance(obs_rms, RunningMeanStd), "dict observation spaces are not supported"
+        ObsNormalization(
+            mean=obs_rms.mean.copy(),
+            var=obs_rms.var.copy(),
+            clip_obs=float(venv.clip_obs),
+            epsilon=float(venv.epsilon),
+        ).save(normalization_path(path))
+
+
+def train_expert(
+    env_id: str,
+    expert_dir: Path,
+    *,
+    timesteps: int,
+    seed: int = 0,
+    n_checkpoints: int = 4,
+    n_envs: int = 4,
+    progress_bar: bool = False,
+) -> Path:
+    """Train PPO (SB3 defaults, 4 envs, observation normalisation) and save it as an expert.
+
+    Returns:
+        The path of the final expert, ``<expert_dir>/<env_id>/ppo_seed<seed>.zip``; checkpoints go
+        to ``<expert_dir>/<env_id>/checkpoints/``.
+    """
+    torch.set_num_threads(1)
+    venv = VecNormalize(make_vec_env(env_id, n_envs=n_envs, seed=seed), norm_reward=True)
+    n_steps = max(64, min(2048, timesteps // (n_envs * 2)))
+    model = PPO(
+        "MlpPolicy", venv, n_steps=n_steps, batch_size=min(64, n_steps * n_envs), seed=seed, device="cpu", verbose=0
+    )
+    env_dir = expert_dir / env_id
+    callback = _Checkpoints(env_dir / "checkpoints", max(1, timesteps // max(n_checkpoints, 1)), f"ppo_seed{seed}")
+    model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
+    path = env_dir / f"ppo_seed{seed}.zip"
+    save_expert(model, path)
+    return path

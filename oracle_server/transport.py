@@ -1,0 +1,30 @@
+"""Zenoh sessions that stay where they are told (loopback by default, no multicast scouting)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+import zenoh
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+"""Encoding of every protocol payload."""
+
+
+def zenoh_config(mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+    """A Zenoh config with multicast and gossip scouting off.
+
+    Args:
+        mode: ``peer``, ``client`` or ``router``.
+        listen: endpoints to listen on, e.g. ``tcp/127.0.0.1:7447``.
+        connect: endpoints to connect to.
+    """
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    return config

@@ -1,0 +1,467 @@
+"""The codec: messages to plain msgpack bytes and back. No pickle anywhere.
+
+Wire form of every message: a msgpack map ``{"schema": 1, "kind": "<kind>", ...fields}``;
+arrays are maps ``{"dtype", "shape", "data"}`` (see ``protocol.arrays``). Decoding checks the size
+limit before parsing, the schema version and kind before the fields, and turns every failure into
+one ``DecodeError`` whose ``code`` says what class of problem it was.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import msgpack
+
+from protocol.arrays import decode_array, encode_array
+from protocol.errors import DecodeError, ErrorCode, ProtocolError
+from protocol.limits import MAX_ARRAY_ELEMENTS, MAX_ITEMS, MAX_MESSAGE_BYTES, MAX_STRING_LENGTH
+from protocol.messages import (
+    SCHEMA_VERSION,
+    AnswererStatus,
+    Backend,
+    ClusterDescription,
+    ComparisonQuery,
+    ComparisonReply,
+    Correction,
+    CorrectionQuery,
+    CorrectionReply,
+    DemonstrationQuery,
+    DemonstrationReply,
+    Description,
+    DescriptionQuery,
+    DescriptionReply,
+    DescriptivePreference,
+    DescriptivePreferenceQuery,
+    DescriptivePreferenceReply,
+    ErrorReply,
+    FeedbackRecord,
+    FeedbackType,
+    Message,
+    Preference,
+    Query,
+    RatingQuery,
+    RatingReply,
+    Reply,
+    Segment,
+    SimState,
+)
+
+# --- parts -------------------------------------------------------------------------------------
+
+
+def _sim_state_to_wire(state: SimState) -> dict[str, Any]:
+    wire: dict[str, Any] = {"backend": state.backend.value, "elapsed_steps": state.elapsed_steps}
+    for name in ("physics", "prev_obs", "action_history"):
+        value = getattr(state, name)
+        if value is not None:
+            wire[name] = encode_array(value)
+    for name in ("path_length", "reset_seed"):
+        value = getattr(state, name)
+        if value is not None:
+            wire[name] = value
+    return wire
+
+
+def _sim_state_from_wire(wire: Any) -> SimState:
+    fields = _map(
+        "start",
+        wire,
+        required={"backend", "elapsed_steps"},
+        optional={"physics", "prev_obs", "action_history", "path_length", "reset_seed"},
+    )
+    arrays = {
+        k: decode_array(f"start.{k}", fields[k]) for k in ("physics", "prev_obs", "action_history") if k in fields
+    }
+    return SimState(
+        backend=_enum("start.backend", Backend, fields["backend"]),
+        elapsed_steps=fields["elapsed_steps"],
+        path_length=fields.get("path_length"),
+        reset_seed=fields.get("reset_seed"),
+        **arrays,
+    )
+
+
+def _segment_to_wire(segment: Segment) -> dict[str, Any]:
+    return {
+        "observations": encode_array(segment.observations),
+        "actions": encode_array(segment.actions),
+        "start": _sim_state_to_wire(segment.start),
+    }
+
+
+def _segment_from_wire(wire: Any) -> Segment:
+    fields = _map("segment", wire, required={"observations", "actions", "start"})
+    return Segment(
+        observations=decode_array("segment.observations", fields["observations"]),
+        actions=decode_array("segment.actions", fields["actions"]),
+        start=_sim_state_from_wire(fields["start"]),
+    )
+
+
+def _pair_from_wire(wire: Any) -> tuple[Segment, Segment]:
+    if not isinstance(wire, list) or len(wire) != 2:
+        raise DecodeError("pairs: each pair must be a list of two segments")
+    return (_segment_from_wire(wire[0]), _segment_from_wire(wire[1]))
+
+
+def _cluster_to_wire(cluster: ClusterDescription) -> dict[str, Any]:
+    return {
+        "cluster_id": cluster.cluster_id,
+        "mean_observation": encode_array(cluster.mean_observation),
+        "mean_action": encode_array(cluster.mean_action),
+        "reward": cluster.reward,
+        "size": cluster.size,
+    }
+
+
+def _cluster_from_wire(wire: Any) -> ClusterDescription:
+    fields = _map("cluster", wire, required={"cluster_id", "mean_observation", "mean_action", "reward", "size"})
+    return ClusterDescription(
+        cluster_id=fields["cluster_id"],
+        mean_observation=decode_array("cluster.mean_observation", fields["mean_observation"]),
+        mean_action=decode_array("cluster.mean_action", fields["mean_action"]),
+        reward=fields["reward"],
+        size=fields["size"],
+    )
+
+
+def _description_to_wire(description: Description) -> dict[str, Any]:
+    return {
+        "assignments": encode_array(description.assignments),
+        "clusters": [_cluster_to_wire(c) for c in description.clusters],
+    }
+
+
+def _description_from_wire(wire: Any) -> Description:
+    fields = _map("description", wire, required={"assignments", "clusters"})
+    return Description(
+        assignments=decode_array("description.assignments", fields["assignments"]),
+        clusters=tuple(_cluster_from_wire(c) for c in _list("description.clusters", fields["clusters"])),
+    )
+
+
+def _correction_to_wire(correction: Correction) -> dict[str, Any]:
+    return {"segment": None if correction.segment is None else _segment_to_wire(correction.segment)}
+
+
+def _correction_from_wire(wire: Any) -> Correction:
+    fields = _map("correction", wire, required={"segment"})
+    return Correction(segment=None if fields["segment"] is None else _segment_from_wire(fields["segment"]))
+
+
+def _descriptive_preference_to_wire(item: DescriptivePreference) -> dict[str, Any]:
+    return {
+        "preference": item.preference.value,
+        "first": _description_to_wire(item.first),
+        "second": _description_to_wire(item.second),
+    }
+
+
+def _descriptive_preference_from_wire(wire: Any) -> DescriptivePreference:
+    fields = _map("preference", wire, required={"preference", "first", "second"})
+    return DescriptivePreference(
+        preference=_enum("preference", Preference, fields["preference"]),
+        first=_description_from_wire(fields["first"]),
+        second=_description_from_wire(fields["second"]),
+    )
+
+
+# --- whole messages ----------------------------------------------------------------------------
+
+_Encoder = Callable[[Any], dict[str, Any]]
+_Decoder = Callable[[dict[str, Any]], Any]
+
+
+def _optional(encode: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    return lambda item: None if item is None else encode(item)
+
+
+def _query_codec(
+    cls: type,
+    items_field: str,
+    encode_item: Callable[[Any], Any],
+    decode_item: Callable[[Any], Any],
+    extra: tuple[str, ...] = (),
+) -> tuple[_Encoder, _Decoder, set[str]]:
+    def encode(message: Any) -> dict[str, Any]:
+        wire = {
+            "query_id": message.query_id,
+            "env_id": message.env_id,
+            items_field: [encode_item(item) for item in getattr(message, items_field)],
+        }
+        wire.update({name: getattr(message, name) for name in extra})
+        return wire
+
+    def decode(fields: dict[str, Any]) -> Any:
+        items = tuple(decode_item(item) for item in _list(items_field, fields[items_field]))
+        return cls(
+            query_id=fields["query_id"],
+            env_id=fields["env_id"],
+            **{items_field: items},
+            **{name: fields[name] for name in extra},
+        )
+
+    return encode, decode, {"query_id", "env_id", items_field, *extra}
+
+
+def _reply_codec(
+    cls: type, items_field: str, encode_item: Callable[[Any], Any], decode_item: Callable[[Any], Any]
+) -> tuple[_Encoder, _Decoder, set[str]]:
+    def encode(message: Any) -> dict[str, Any]:
+        items = [None if item is None else encode_item(item) for item in getattr(message, items_field)]
+        return {"query_id": message.query_id, "answerer": message.answerer, items_field: items}
+
+    def decode(fields: dict[str, Any]) -> Any:
+        items = tuple(None if item is None else decode_item(item) for item in _list(items_field, fields[items_field]))
+        return cls(query_id=fields["query_id"], answerer=fields["answerer"], **{items_field: items})
+
+    return encode, decode, {"query_id", "answerer", items_field}
+
+
+def _segment_pair_to_wire(pair: tuple[Segment, Segment]) -> list[dict[str, Any]]:
+    return [_segment_to_wire(pair[0]), _segment_to_wire(pair[1])]
+
+
+def _identity(value: Any) -> Any:
+    return value
+
+
+_CODECS: dict[str, tuple[type, tuple[_Encoder, _Decoder, set[str]]]] = {
+    "rating.query": (RatingQuery, _query_codec(RatingQuery, "segments", _segment_to_wire, _segment_from_wire)),
+    "comparison.query": (
+        ComparisonQuery,
+        _query_codec(ComparisonQuery, "pairs", _segment_pair_to_wire, _pair_from_wire),
+    ),
+    "demonstration.query": (
+        DemonstrationQuery,
+        _query_codec(DemonstrationQuery, "starts", _sim_state_to_wire, _sim_state_from_wire, extra=("horizon",)),
+    ),
+    "correction.query": (
+        CorrectionQuery,
+        _query_codec(CorrectionQuery, "segments", _segment_to_wire, _segment_from_wire),
+    ),
+    "description.query": (
+        DescriptionQuery,
+        _query_codec(DescriptionQuery, "segments", _segment_to_wire, _segment_from_wire),
+    ),
+    "descriptive_preference.query": (
+        DescriptivePreferenceQuery,
+        _query_codec(DescriptivePreferenceQuery, "pairs", _segment_pair_to_wire, _pair_from_wire),
+    ),
+    "rating.reply": (RatingReply, _reply_codec(RatingReply, "ratings", _identity, _identity)),
+    "comparison.reply": (
+        ComparisonReply,
+        _reply_codec(ComparisonReply, "preferences", lambda p: p.value, lambda v: _enum("preference", Preference, v)),
+    ),
+    "demonstration.reply": (
+        DemonstrationReply,
+        _reply_codec(DemonstrationReply, "demonstrations", _segment_to_wire, _segment_from_wire),
+    ),
+    "correction.reply": (
+        CorrectionReply,
+        _reply_codec(CorrectionReply, "corrections", _correction_to_wire, _correction_from_wire),
+    ),
+    "description.reply": (
+        DescriptionReply,
+        _reply_codec(DescriptionReply, "descriptions", _description_to_wire, _description_from_wire),
+    ),
+    "descriptive_preference.reply": (
+        DescriptivePreferenceReply,
+        _reply_codec(
+            DescriptivePreferenceReply,
+            "preferences",
+            _descriptive_preference_to_wire,
+            _descriptive_preference_from_wire,
+        ),
+    ),
+}
+_KIND_OF: dict[type, str] = {cls: kind for kind, (cls, _) in _CODECS.items()}
+
+QUERY_KINDS: dict[FeedbackType, str] = {t: f"{t.value}.query" for t in FeedbackType}
+REPLY_KINDS: dict[FeedbackType, str] = {t: f"{t.value}.reply" for t in FeedbackType}
+
+
+def _to_wire(message: Message) -> dict[str, Any]:
+    if isinstance(message, ErrorReply):
+        return {
+            "kind": "error",
+            "query_id": message.query_id,
+            "answerer": message.answerer,
+            "code": message.code.value,
+            "message": message.message,
+        }
+    if isinstance(message, FeedbackRecord):
+        return {
+            "kind": "feedback.record",
+            "env_id": message.env_id,
+            "query": _to_wire(message.query),
+            "reply": _to_wire(message.reply),
+            "answered_at": message.answered_at,
+            "latency_s": message.latency_s,
+        }
+    if isinstance(message, AnswererStatus):
+        return {
+            "kind": "status",
+            "answerer": message.answerer,
+            "env_id": message.env_id,
+            "feedback_types": [t.value for t in message.feedback_types],
+            "started_at": message.started_at,
+            "details": message.details,
+        }
+    kind = _KIND_OF.get(type(message))
+    if kind is None:
+        raise ProtocolError(f"cannot encode {type(message).__name__}: not a protocol message")
+    encode = _CODECS[kind][1][0]
+    return {"kind": kind, **encode(message)}
+
+
+def _from_wire(wire: Any) -> Message:
+    if not isinstance(wire, dict):
+        raise DecodeError("a message must be a msgpack map")
+    kind = wire.get("kind")
+    if kind == "error":
+        fields = _map("error", wire, required={"kind", "query_id", "answerer", "code", "message"})
+        return ErrorReply(
+            query_id=_str("query_id", fields["query_id"]),
+            answerer=_str("answerer", fields["answerer"]),
+            code=_enum("code", ErrorCode, fields["code"]),
+            message=_str("message", fields["message"]),
+        )
+    if kind == "feedback.record":
+        fields = _map("record", wire, required={"kind", "env_id", "query", "reply", "answered_at", "latency_s"})
+        # Check the nested kinds before recursing: a record may hold a query and a reply, nothing else.
+        query_kind = fields["query"].get("kind") if isinstance(fields["query"], dict) else None
+        reply_kind = fields["reply"].get("kind") if isinstance(fields["reply"], dict) else None
+        if query_kind not in QUERY_KINDS.values() or reply_kind not in REPLY_KINDS.values():
+            raise DecodeError("record: query and reply must be a query and a reply")
+        query, reply = _from_wire(fields["query"]), _from_wire(fields["reply"])
+        if not isinstance(query, tuple(QUERY_CLASSES)) or not isinstance(reply, tuple(REPLY_CLASSES)):
+            raise DecodeError("record: query and reply must be a query and a reply")
+        return FeedbackRecord(
+            env_id=_str("env_id", fields["env_id"]),
+            query=query,  # type: ignore[arg-type]
+            reply=reply,  # type: ignore[arg-type]
+            answered_at=float(fields["answered_at"]),
+            latency_s=float(fields["latency_s"]),
+        )
+    if kind == "status":
+        fields = _map(
+            "status", wire, required={"kind", "answerer", "env_id", "feedback_types", "started_at", "details"}
+        )
+        if not isinstance(fields["details"], dict):
+            raise DecodeError("status.details: expected a map")
+        return AnswererStatus(
+            answerer=_str("answerer", fields["answerer"]),
+            env_id=_str("env_id", fields["env_id"]),
+            feedback_types=tuple(
+                _enum("feedback_types", FeedbackType, t) for t in _list("feedback_types", fields["feedback_types"])
+            ),
+            started_at=float(fields["started_at"]),
+            details=fields["details"],
+        )
+    if kind not in _CODECS:
+        raise DecodeError(
+            f"unknown message kind {kind!r}; known: {sorted([*_CODECS, 'error', 'feedback.record', 'status'])}",
+            code=ErrorCode.UNSUPPORTED_TYPE,
+        )
+    _, (_, decode, field_names) = _CODECS[kind]
+    fields = _map(kind, {k: v for k, v in wire.items() if k != "kind"}, required=field_names)
+    return decode(fields)  # type: ignore[no-any-return]
+
+
+QUERY_CLASSES = tuple(_CODECS[kind][0] for kind in QUERY_KINDS.values())
+REPLY_CLASSES = tuple(_CODECS[kind][0] for kind in REPLY_KINDS.values())
+
+
+def encode(message: Message) -> bytes:
+    """Encode a message to msgpack bytes.
+
+    Raises:
+        ProtocolError: the message is not a protocol message, or encodes to more than
+            ``MAX_MESSAGE_BYTES``.
+    """
+    data: bytes = msgpack.packb({"schema": SCHEMA_VERSION, **_to_wire(message)}, use_bin_type=True)
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")
+    return data
+
+
+def decode(data: bytes) -> Message:
+    """Decode msgpack bytes into a message, validating everything.
+
+    Raises:
+        DecodeError: with ``code`` ``bad_request`` (malformed, oversized, invalid fields),
+            ``schema_version_mismatch`` or ``unsupported_type`` (unknown kind). Its ``query_id``
+            is the query id if it could be read, else None.
+    """
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise DecodeError(f"message of {len(data)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")
+    try:
+        wire = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_bin_len=MAX_MESSAGE_BYTES,
+            max_str_len=MAX_MESSAGE_BYTES,
+            max_array_len=MAX_ARRAY_ELEMENTS,
+            max_map_len=MAX_ITEMS * 4,
+            max_ext_len=0,
+        )
+    except Exception as error:  # msgpack raises many types (ValueError, ExtraData, FormatError...)
+        raise DecodeError(f"not valid msgpack: {error}") from None
+    query_id = wire.get("query_id") if isinstance(wire, dict) else None
+    query_id = query_id if isinstance(query_id, str) and 0 < len(query_id) <= MAX_STRING_LENGTH else None
+    try:
+        if not isinstance(wire, dict):
+            raise DecodeError("a message must be a msgpack map")
+        schema = wire.pop("schema", None)
+        if type(schema) is not int or schema != SCHEMA_VERSION:
+            raise DecodeError(
+                f"schema version {schema!r} is not supported; this side speaks {SCHEMA_VERSION}",
+                code=ErrorCode.SCHEMA_VERSION_MISMATCH,
+            )
+        return _from_wire(wire)
+    except ProtocolError as error:
+        raise DecodeError(error.message, code=error.code, query_id=query_id) from None
+    except (TypeError, ValueError, KeyError, AttributeError) as error:
+        raise DecodeError(f"invalid message: {error}", query_id=query_id) from None
+
+
+# --- validation helpers ------------------------------------------------------------------------
+
+
+def _map(name: str, wire: Any, *, required: set[str], optional: set[str] = frozenset()) -> dict[str, Any]:  # type: ignore[assignment]
+    if not isinstance(wire, dict):
+        raise DecodeError(f"{name}: expected a map")
+    keys = set(wire)
+    if missing := required - keys:
+        raise DecodeError(f"{name}: missing field(s) {sorted(missing)}")
+    if unknown := keys - required - optional:
+        raise DecodeError(f"{name}: unknown field(s) {sorted(map(str, unknown))}")
+    return wire
+
+
+def _list(name: str, wire: Any) -> list[Any]:
+    if not isinstance(wire, list):
+        raise DecodeError(f"{name}: expected a list")
+    if len(wire) > MAX_ITEMS:
+        raise DecodeError(f"{name}: {len(wire)} items exceed the limit of {MAX_ITEMS}")
+    return wire
+
+
+def _str(name: str, wire: Any) -> str:
+    if not isinstance(wire, str):
+        raise DecodeError(f"{name}: expected a string")
+    return wire
+
+
+def _enum(name: str, enum: Any, wire: Any) -> Any:
+    try:
+        return enum(wire)
+    except ValueError:
+        raise DecodeError(f"{name}: {wire!r} is not one of {[e.value for e in enum]}") from None
+
+
+__all__ = ["QUERY_CLASSES", "QUERY_KINDS", "REPLY_CLASSES", "REPLY_KINDS", "Query", "Reply", "decode", "encode"]
