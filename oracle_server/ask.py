@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 import zenoh
 
-from oracle_server.client import FeedbackClient, NoAnswererError
+from oracle_server.client import FeedbackClient
 from oracle_server.simulator import make_simulator
 from oracle_server.transport import zenoh_config
 from protocol import (
@@ -114,14 +114,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         client = FeedbackClient(session, args.env, args.namespace)
         deadline = time.monotonic() + args.wait
         while True:
-            try:
-                answerer = args.answerer or client.pick(FeedbackType.RATING)
+            live = client.answerers()
+            answerer = args.answerer or next(iter(sorted(live)), None)
+            if answerer in live:
                 break
-            except NoAnswererError:
-                if time.monotonic() > deadline:
-                    print(f"oracle-ask: no answerer for {args.env} on {', '.join(connect)}", file=sys.stderr)
-                    return 1
-                time.sleep(0.2)
+            if time.monotonic() > deadline:
+                print(f"oracle-ask: no answerer for {args.env} on {', '.join(connect)}", file=sys.stderr)
+                return 1
+            time.sleep(0.5)
         print(f"asking {answerer} about {args.env} (two random segments of up to {args.length} steps)")
         for query in one_query_per_type(args.env, segments, f"ask-{uuid.uuid4().hex[:6]}"):
             started = time.perf_counter()

@@ -186,15 +186,21 @@ class StateActionClusters:
 
     def _run(self) -> None:
         while True:
-            item = self._incoming.get()
+            batches = [self._incoming.get()]
+            # Coalesce whatever else is waiting: one update for many small batches.
+            while batches[-1] is not None and not self._incoming.empty():
+                batches.append(self._incoming.get_nowait())
+            data = [b for b in batches if b is not None]
             try:
-                if item is None:
-                    return
-                self._update(*item)
+                if data:
+                    self._update(np.concatenate([raw for raw, _ in data]), np.concatenate([r for _, r in data]))
             except Exception:  # a failed update must not end the thread; the next batch goes on
                 log.exception("clusters: update failed")
             finally:
-                self._incoming.task_done()
+                for _ in batches:
+                    self._incoming.task_done()
+            if batches[-1] is None:
+                return
 
     def _update(self, raw: np.ndarray, rewards: np.ndarray) -> None:
         self._append(raw, rewards)

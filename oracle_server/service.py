@@ -34,9 +34,11 @@ from protocol import (
     Keys,
     ProtocolError,
     Query,
+    ValidationError,
     decode,
     encode,
 )
+from protocol.messages import check_id
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +163,7 @@ class OracleService:
 
     def _serve(self, feedback_type: FeedbackType, query: zenoh.Query, received: float) -> None:
         query_id: str | None = None
+        record: FeedbackRecord | None = None
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             message = decode(payload)
@@ -173,31 +176,31 @@ class OracleService:
                 )
             asked = cast(Query, message)
             reply = self.oracle.answer(asked)
-            data = encode(reply)
-            query.reply(query.key_expr, data, encoding=MSGPACK)
+            query.reply(query.key_expr, encode(reply), encoding=MSGPACK)
+            query.drop()  # the final reply goes out now, not after the publication below
             latency = time.perf_counter() - received
             self.stats.record(feedback_type, latency, None)
             record = FeedbackRecord(
                 env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
             )
-            self._publishers[feedback_type].put(encode(record))
         except ProtocolError as error:
             self._reply_error(query, error.query_id or query_id, feedback_type, error.code, error.message, received)
         except OracleError as error:
             self._reply_error(query, query_id, feedback_type, error.code, error.message, received)
         except Exception as error:  # any other failure is ours: log it, answer, keep serving
             log.exception("internal error answering a %s query", feedback_type.value)
-            self._reply_error(
-                query,
-                query_id,
-                feedback_type,
-                ErrorCode.INTERNAL,
-                f"internal error ({type(error).__name__}: {error}); logged by the oracle",
-                received,
-            )
+            message_text = f"internal error ({type(error).__name__}: {error}); logged by the oracle"
+            self._reply_error(query, query_id, feedback_type, ErrorCode.INTERNAL, message_text, received)
         finally:
-            query.drop()
             self._release()
+        if record is not None:
+            self._publish(feedback_type, record)
+
+    def _publish(self, feedback_type: FeedbackType, record: FeedbackRecord) -> None:
+        try:
+            self._publishers[feedback_type].put(encode(record))
+        except Exception:  # the reply went out; a record too large or a closing session must not kill the thread
+            log.exception("could not publish the %s record of %s", feedback_type.value, record.query.query_id)
 
     def _reply_error(
         self,
@@ -208,16 +211,24 @@ class OracleService:
         message: str,
         received: float,
     ) -> None:
-        error = ErrorReply(query_id=query_id or "unknown", answerer=self.config.answerer_id, code=code, message=message)
+        """Send an error as the final reply of ``query``."""
+        error = ErrorReply(query_id=_valid_id(query_id), answerer=self.config.answerer_id, code=code, message=message)
         try:
             query.reply(query.key_expr, encode(error), encoding=MSGPACK)
         except Exception:  # the asker may be gone; nothing else to do
             log.warning("could not send a %s error reply", code.value, exc_info=True)
         finally:
-            if code is ErrorCode.OVERLOADED:
-                query.drop()
+            query.drop()
         self.stats.record(feedback_type, time.perf_counter() - received, code)
 
     def _release(self) -> None:
         with self._pending_lock:
             self._pending -= 1
+
+
+def _valid_id(query_id: str | None) -> str:
+    """The query id to put in an error reply: the asker's if it is a valid id, else ``unknown``."""
+    try:
+        return check_id("query_id", query_id)
+    except ValidationError:
+        return "unknown"

@@ -161,22 +161,29 @@ def replay(sim: Simulator, segment: Segment, *, rtol: float, atol: float) -> np.
             f"{sim.env_id} takes {sim.action_space}"
         )
     rewards = np.empty(len(segment), dtype=np.float64)
+    replayed = np.empty(expected.shape, dtype=np.float64)
     for t in range(len(segment)):
-        _check_observation(t, obs, expected[t], rtol=rtol, atol=atol)
+        replayed[t] = obs
         obs, rewards[t], terminated, truncated = sim.step(segment.actions[t])
         if (terminated or truncated) and t < len(segment) - 1:
+            _check_observations(replayed[: t + 1], expected[: t + 1], rtol=rtol, atol=atol)
             end = "terminated" if terminated else "was truncated by the time limit"
             raise ReplayMismatch(f"the episode {end} after step {t}, but the segment has {len(segment)} steps")
+    _check_observations(replayed, expected, rtol=rtol, atol=atol)
     return rewards
 
 
-def _check_observation(t: int, got: np.ndarray, expected: np.ndarray, *, rtol: float, atol: float) -> None:
-    if not np.allclose(got, expected, rtol=rtol, atol=atol):
-        worst = int(np.argmax(np.abs(got - expected)))
-        raise ReplayMismatch(
-            f"observation {t} does not replay: feature {worst} is {expected.flat[worst]!r} in the segment, "
-            f"{got.flat[worst]!r} in the simulator (rtol {rtol}, atol {atol})"
-        )
+def _check_observations(got: np.ndarray, expected: np.ndarray, *, rtol: float, atol: float) -> None:
+    """Raise ``ReplayMismatch`` naming the first step and feature that differ beyond the tolerance."""
+    close = np.isclose(got, expected, rtol=rtol, atol=atol).reshape(len(got), -1)
+    if close.all():
+        return
+    t = int(np.argmin(close.all(axis=1)))
+    worst = int(np.argmax(np.abs(got[t] - expected[t])))
+    raise ReplayMismatch(
+        f"observation {t} does not replay: feature {worst} is {expected[t].flat[worst]!r} in the segment, "
+        f"{got[t].flat[worst]!r} in the simulator (rtol {rtol}, atol {atol})"
+    )
 
 
 def rollout_batch(

@@ -1,0 +1,90 @@
+"""``oracle-demo``: the oracle on Walker2d-v5 answering one query of each type, end to end.
+
+Without shipped experts (they come with the experts-and-environments issue) it first trains a
+small PPO expert with checkpoints (a few minutes, with a progress bar), unless one is already in
+``--expert-dir``. Then it starts ``oracle-server`` as its own process on a free loopback port,
+asks it one query of each of the six types with ``oracle-ask``, and shuts it down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from oracle_server import ask
+from oracle_server.experts import ExpertFiles
+from oracle_server.training import train_expert
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="oracle-demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="Walker2d-v5")
+    parser.add_argument("--expert-dir", type=Path, default=Path("demo_experts"))
+    parser.add_argument("--state-dir", type=Path, default=Path("oracle_state"))
+    parser.add_argument("--train-steps", type=int, default=200_000, help="PPO steps of the demo expert")
+    args = parser.parse_args(argv)
+
+    if not ExpertFiles.find(args.expert_dir, args.env).experts:
+        print(
+            f"No expert for {args.env} in {args.expert_dir}: training a small PPO expert "
+            f"({args.train_steps:,} steps, a few minutes on two cores). Shipped experts come later."
+        )
+        started = time.perf_counter()
+        path = train_expert(
+            args.env, args.expert_dir, timesteps=args.train_steps, seed=0, n_checkpoints=4, progress_bar=True
+        )
+        print(f"trained {path} in {time.perf_counter() - started:.0f} s")
+
+    port = _free_port()
+    command = [
+        sys.executable,
+        "-m",
+        "oracle_server.cli",
+        "--env",
+        args.env,
+        "--expert-dir",
+        str(args.expert_dir),
+        "--state-dir",
+        str(args.state_dir),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--answerer-id",
+        "oracle-demo",
+    ]
+    print("starting:", " ".join(command[2:]))
+    server = subprocess.Popen(command)
+    try:
+        code = ask.main(
+            ["--env", args.env, "--connect", f"tcp/127.0.0.1:{port}", "--answerer", "oracle-demo", "--wait", "300"]
+        )
+    finally:
+        stopped = _stop(server)
+    return code if stopped else 1
+
+
+def _stop(server: subprocess.Popen[bytes]) -> bool:
+    """SIGTERM the server and wait for its clean exit; kill it after 30 s."""
+    server.send_signal(signal.SIGTERM)
+    try:
+        server.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        print("oracle-demo: the server did not stop within 30 s and was killed", file=sys.stderr)
+        return False
+    return server.returncode == 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,32 @@
+"""Shared fixtures: tiny experts trained once per test session, and free loopback ports."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+from oracle_server.training import train_expert
+
+TEST_ENV = "Hopper-v5"
+"""The environment most oracle tests run on (cheap, and it terminates, which tests edge cases)."""
+
+
+@pytest.fixture(scope="session")
+def tiny_expert_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two tiny PPO experts (with checkpoints and observation normalisation) for ``TEST_ENV``.
+
+    They are barely trained (a few seconds each): enough to be better than random behaviour from
+    most states, which is all the oracle's tests need.
+    """
+    directory = tmp_path_factory.mktemp("experts")
+    for seed in (0, 1):
+        train_expert(TEST_ENV, directory, timesteps=4096, seed=seed, n_checkpoints=2)
+    return directory
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
