@@ -123,7 +123,7 @@ class StateActionClusters:
         self._rng = np.random.default_rng(seed)
         self._path = path
         self._incoming: queue.Queue[tuple[np.ndarray, np.ndarray] | None] = queue.Queue(maxsize=1024)
-        self._stop = threading.Event()
+        self._state_lock = threading.Lock()  # buffer and k-means: the updating thread vs. save()
         self._thread: threading.Thread | None = None
         self._model: ClusterModel
         self._size = self._seen = self._new_since_fit = 0
@@ -193,7 +193,8 @@ class StateActionClusters:
             data = [b for b in batches if b is not None]
             try:
                 if data:
-                    self._update(np.concatenate([raw for raw, _ in data]), np.concatenate([r for _, r in data]))
+                    with self._state_lock:
+                        self._update(np.concatenate([raw for raw, _ in data]), np.concatenate([r for _, r in data]))
             except Exception:  # a failed update must not end the thread; the next batch goes on
                 log.exception("clusters: update failed")
             finally:
@@ -254,17 +255,22 @@ class StateActionClusters:
         self._model = ClusterModel(centers, sums_obs, sums_act, sums_reward, counts, version=version)
         self._new_since_fit = 0
         self.refits += 1
-        if not initial:
-            self.save()
+        if not initial and self._path is not None:
+            self._save(self._path)  # the caller holds the state lock
 
     # --- persistence ----------------------------------------------------------------------------
 
     def save(self) -> None:
+        """Persist the model and buffer (atomically: write, then rename)."""
         if self._path is None:
             return
+        with self._state_lock:
+            self._save(self._path)
+
+    def _save(self, path: Path) -> None:
         m = self._model
-        self._path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self._path.with_suffix(".tmp.npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
         np.savez(
             tmp,
             centers=m.centers,
@@ -279,7 +285,7 @@ class StateActionClusters:
             new_since_fit=self._new_since_fit,
             buffer_size=self._buffer_size,
         )
-        tmp.replace(self._path)
+        tmp.replace(path)
 
     def _load(self, path: Path, n_clusters: int) -> bool:
         with np.load(path, allow_pickle=False) as data:

@@ -31,6 +31,9 @@ from oracle_server.simulator import (
 )
 from protocol import ErrorCode, Segment, SimState
 
+MAX_BATCHED_SIMS = 32
+"""Most simulators one worker steps in lockstep for one policy (bounds its memory)."""
+
 
 class ItemError(Exception):
     """One item of a query cannot be answered; carries the item's index and the error code."""
@@ -146,13 +149,18 @@ class GroundTruth:
         return self._rollouts(starts, horizon, lambda obs: np.stack([space.sample() for _ in obs]))
 
     def _rollouts(self, starts: Sequence[SimState], horizon: int, act: Any) -> list[Rollout]:
-        sims = self.sims(len(starts))
-        for i, (sim, start) in enumerate(zip(sims, starts, strict=True)):
+        # Batches of at most MAX_BATCHED_SIMS simulators bound the memory a worker holds.
+        sims = self.sims(min(len(starts), MAX_BATCHED_SIMS))
+        for i, start in enumerate(starts):
             try:
-                sim.restore(start)
+                sims[i % len(sims)].restore(start)
             except RestoreError as error:
                 raise ItemError(i, f"start state does not restore: {error}") from None
-        return rollout_batch(sims, list(starts), horizon, act)
+        rollouts: list[Rollout] = []
+        for first in range(0, len(starts), len(sims)):
+            batch = list(starts[first : first + len(sims)])
+            rollouts.extend(rollout_batch(sims[: len(batch)], batch, horizon, act))
+        return rollouts
 
     def collect(self, policy_path: Path | None, steps: int, seed: int) -> Trajectory:
         """Run a checkpoint (or random actions, when ``policy_path`` is None) for ``steps`` steps."""

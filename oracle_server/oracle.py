@@ -99,6 +99,12 @@ class Oracle:
             path=state_dir / "clusters.npz",
         )
         self.clusters.start()
+        if not self.info.expert_names:
+            log.warning(
+                "no experts for %s: demonstrations and corrections will answer no_expert_available "
+                "(pass --expert-dir; oracle-demo trains one into demo_experts/)",
+                config.env_id,
+            )
         # Demonstration noise scales and bounds come from the calibration steps.
         self._obs_std = calibration.observations.std(axis=0)
         self._obs_bounds = (calibration.observations.min(axis=0), calibration.observations.max(axis=0))
