@@ -165,8 +165,10 @@ class ReturnWindow:
         if len(calibration_returns) < 2:
             raise ValueError("the calibration set needs at least two segments to make rating bins")
         self._fixed = window == 0
-        # Until online returns arrive, the most recent `window` calibration returns stand in.
-        initial = calibration_returns if self._fixed else calibration_returns[-window:]
+        # Until online returns arrive, `window` of the calibration returns stand in.
+        # A seeded random subsample: the returns are ordered by source, so a tail would be biased.
+        order = np.random.default_rng(0).permutation(len(calibration_returns))
+        initial = calibration_returns if self._fixed else calibration_returns[order[:window]]
         self._returns: deque[float] = deque(initial.tolist(), maxlen=None if self._fixed else window)
         self._skip_threshold = skip_threshold
         self._lock = threading.Lock()

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from sklearn.cluster import MiniBatchKMeans
+from threadpoolctl import threadpool_limits
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +182,13 @@ class StateActionClusters:
         self.save()
 
     def flush(self) -> None:
-        """Wait until every step handed over so far is in the buffer and the model."""
+        """Wait until every step handed over so far is in the buffer and the model.
+
+        Raises:
+            RuntimeError: the background thread was not started (nothing would ever be processed).
+        """
+        if self._thread is None:
+            raise RuntimeError("clusters: start() the background thread before flush()")
         self._incoming.join()
 
     def _run(self) -> None:
@@ -193,15 +200,26 @@ class StateActionClusters:
             data = [b for b in batches if b is not None]
             try:
                 if data:
-                    with self._state_lock:
-                        self._update(np.concatenate([raw for raw, _ in data]), np.concatenate([r for _, r in data]))
-            except Exception:  # a failed update must not end the thread; the next batch goes on
-                log.exception("clusters: update failed")
+                    self._update_safely(data)
             finally:
                 for _ in batches:
                     self._incoming.task_done()
             if batches[-1] is None:
                 return
+
+    def _update_safely(self, batches: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Update with all batches at once; if that fails, batch by batch, so one bad batch does not
+        take the others with it. A failure never ends the thread."""
+        attempts = [batches] if len(batches) == 1 else [batches, *([b] for b in batches)]
+        for attempt in attempts:
+            try:
+                # One BLAS/OpenMP thread: the worker processes need the cores more than k-means does.
+                with self._state_lock, threadpool_limits(1):
+                    self._update(np.concatenate([raw for raw, _ in attempt]), np.concatenate([r for _, r in attempt]))
+                if attempt is batches:
+                    return
+            except Exception:
+                log.exception("clusters: update failed (%d new pairs)", sum(len(r) for _, r in attempt))
 
     def _update(self, raw: np.ndarray, rewards: np.ndarray) -> None:
         self._append(raw, rewards)

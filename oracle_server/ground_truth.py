@@ -266,14 +266,15 @@ class GroundTruthPool:
         return lambda: [rewards for future in futures for rewards in future.result()]
 
     def best_expert_rollouts(
-        self, starts: Sequence[SimState], horizon: int, gamma: float
+        self, starts: Sequence[SimState], horizons: Sequence[int], gamma: float
     ) -> Callable[[], list[Rollout]]:
         """Start every expert's rollouts (experts in parallel); call the result to wait for, per start,
-        the rollout with the highest discounted return."""
-        futures = [self.submit("expert_rollouts", e, list(starts), horizon) for e in range(len(self.info.expert_names))]
+        the rollout of at most ``horizons[i]`` steps with the highest discounted return."""
+        longest = max(horizons)
+        futures = [self.submit("expert_rollouts", e, list(starts), longest) for e in range(len(self.info.expert_names))]
 
         def best() -> list[Rollout]:
-            candidates = [future.result() for future in futures]
+            candidates = [[r.truncated(h) for r, h in zip(f.result(), horizons, strict=True)] for f in futures]
             return [
                 max((rollouts[i] for rollouts in candidates), key=lambda r: discounted_return(r.rewards, gamma))
                 for i in range(len(starts))

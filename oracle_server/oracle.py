@@ -184,7 +184,7 @@ class Oracle:
 
     def _comparison(self, query: ComparisonQuery) -> ComparisonReply:
         segments = [s for pair in query.pairs for s in pair]
-        rewards = self.pool.replay_segments(segments)()
+        rewards = self._replay_pairs(segments)
         values = np.array([self.teacher.segment_value(r) for r in rewards])
         bins, rng = self.window.bins(), self.teacher.rng(query.query_id)
         preferences = self._prefer_pairs(
@@ -195,7 +195,8 @@ class Oracle:
 
     def _demonstration(self, query: DemonstrationQuery) -> DemonstrationReply:
         self._require_experts(FeedbackType.DEMONSTRATION)
-        rollouts = self.pool.best_expert_rollouts(query.starts, query.horizon, self.calibration.gamma)()
+        horizons = [query.horizon] * len(query.starts)
+        rollouts = self.pool.best_expert_rollouts(query.starts, horizons, self.calibration.gamma)()
         rng = self.teacher.rng(query.query_id)
         rollouts = self._with_mistakes(rollouts, query.horizon, rng)
         demonstrations = tuple(self._noisy_segment(r, rng) for r in rollouts)
@@ -203,13 +204,13 @@ class Oracle:
 
     def _correction(self, query: CorrectionQuery) -> CorrectionReply:
         self._require_experts(FeedbackType.CORRECTION)
-        horizon = max(len(s) for s in query.segments)
+        lengths = [len(s) for s in query.segments]
         # Replay (which also validates the segments) and expert rollouts run side by side.
         replayed = self.pool.replay_segments(query.segments)
-        rollouts = self.pool.best_expert_rollouts([s.start for s in query.segments], horizon, self.calibration.gamma)
+        starts = [s.start for s in query.segments]
+        rollouts = self.pool.best_expert_rollouts(starts, lengths, self.calibration.gamma)
         rewards = replayed()  # first: a segment that does not replay is the more precise error
         candidates = rollouts()
-        candidates = [_truncate(r, len(s)) for r, s in zip(candidates, query.segments, strict=True)]
         rng = self.teacher.rng(query.query_id)
         bins = self.window.bins()
         original = np.array([self.teacher.segment_value(r) for r in rewards])
@@ -218,11 +219,11 @@ class Oracle:
         noisy_original, noisy_corrected = noisy[: len(original)], noisy[len(original) :]
         mistaken = [self.teacher.mistake(rng) for _ in candidates]
         if any(mistaken):
-            randoms = self.pool.random_rollouts([r.start for r in candidates], horizon, int(rng.integers(2**31)))
+            randoms = self.pool.random_rollouts(starts, max(lengths), int(rng.integers(2**31)))
         corrections = []
         for i, candidate in enumerate(candidates):
             if mistaken[i]:
-                corrections.append(Correction(segment=_truncate(randoms[i], len(query.segments[i])).to_segment()))
+                corrections.append(Correction(segment=randoms[i].truncated(lengths[i]).to_segment()))
             elif noisy_corrected[i] > noisy_original[i]:
                 corrections.append(Correction(segment=candidate.to_segment()))
             else:
@@ -241,7 +242,7 @@ class Oracle:
 
     def _descriptive_preference(self, query: DescriptivePreferenceQuery) -> DescriptivePreferenceReply:
         segments = [s for pair in query.pairs for s in pair]
-        rewards = self.pool.replay_segments(segments)()
+        rewards = self._replay_pairs(segments)
         rng = self.teacher.rng(query.query_id)
         describe, threshold = self._describer(rng)
         descriptions = [describe(s) for s in segments]
@@ -257,6 +258,14 @@ class Oracle:
         return DescriptivePreferenceReply(query_id=query.query_id, answerer=self.answerer_id, preferences=items)
 
     # --- parts ----------------------------------------------------------------------------------
+
+    def _replay_pairs(self, segments: list[Segment]) -> list[np.ndarray]:
+        """Replay the flattened segments of pairs; errors name the pair and which of its segments."""
+        try:
+            return self.pool.replay_segments(segments)()
+        except ItemError as error:
+            side = "first" if error.index % 2 == 0 else "second"
+            raise ItemError(error.index // 2, f"{side} segment: {error.message}", error.code) from None
 
     def _prefer_pairs(
         self, values: np.ndarray, noisy: np.ndarray, scale: float, threshold: float | None, rng: np.random.Generator
@@ -429,12 +438,3 @@ def load_or_build_calibration(
     calibration.save(path)
     progress(f"calibration: {len(calibration)} segments saved to {path}")
     return calibration
-
-
-def _truncate(rollout: Rollout, length: int) -> Rollout:
-    return Rollout(
-        observations=rollout.observations[:length],
-        actions=rollout.actions[:length],
-        rewards=rollout.rewards[:length],
-        start=rollout.start,
-    )

@@ -21,6 +21,10 @@ MUJOCO_ENV_IDS = ("HalfCheetah-v5", "Walker2d-v5", "Swimmer-v5", "Ant-v5", "Hopp
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 
+DERIVED_FIELDS = ("qfrc_actuator", "cinert", "cvel", "cfrc_ext", "xpos", "xipos")
+"""``MjData`` fields that observations and rewards read, saved after the integration state (in this
+order, each flattened) because ``mj_forward`` would not reproduce them as ``env.step`` left them."""
+
 
 class RestoreError(ValueError):
     """A start state cannot be restored in this simulator (wrong backend, size or step count)."""
@@ -46,6 +50,10 @@ class Rollout:
     rewards: np.ndarray
     start: SimState
 
+    def truncated(self, length: int) -> Rollout:
+        """The first ``length`` steps (all of them if shorter)."""
+        return Rollout(self.observations[:length], self.actions[:length], self.rewards[:length], self.start)
+
     def to_segment(self) -> Segment:
         return Segment(observations=self.observations, actions=self.actions, start=self.start)
 
@@ -62,8 +70,13 @@ def _find_time_limit(env: gym.Env[Any, Any]) -> gym.wrappers.TimeLimit | None:
 class MujocoSimulator:
     """One gymnasium MuJoCo env with exact state save and restore.
 
-    ``mj_getState``/``mj_setState`` with ``mjSTATE_INTEGRATION`` plus the TimeLimit's step counter
-    restore bit-exactly (``set_state(qpos, qvel)`` does not: it misses the warm start).
+    The snapshot (``SimState.physics``) is the ``mjSTATE_INTEGRATION`` state followed by the derived
+    quantities ``DERIVED_FIELDS`` that the envs' observations and rewards read. After ``env.step``
+    those are as MuJoCo left them at the last substep, not as ``mj_forward`` would recompute them
+    from the new state (Ant's contact forces differ by up to 1.0), so they are saved and written
+    back. Restore: set the state, ``mj_forward`` (everything else consistent), set the state again
+    (``mj_forward`` overwrote the solver's warm start), write the derived fields back, and set the
+    TimeLimit's step counter. Replays are then bit-exact; ``set_state(qpos, qvel)`` is not.
 
     Args:
         env_id: a gymnasium MuJoCo id (see ``MUJOCO_ENV_IDS``).
@@ -79,7 +92,10 @@ class MujocoSimulator:
         self.max_episode_steps = self._time_limit._max_episode_steps if self._time_limit else None
         self._model = self.env.unwrapped.model  # type: ignore[attr-defined]
         self._data = self.env.unwrapped.data  # type: ignore[attr-defined]
-        self.state_size = mujoco.mj_stateSize(self._model, _INTEGRATION)
+        self._integration_size = mujoco.mj_stateSize(self._model, _INTEGRATION)
+        self._derived = [getattr(self._data, name) for name in DERIVED_FIELDS]
+        self.state_size = self._integration_size + sum(field.size for field in self._derived)
+        """Length of ``SimState.physics`` for this env."""
         self.action_space = self.env.action_space
         self.observation_space = self.env.observation_space
 
@@ -88,8 +104,9 @@ class MujocoSimulator:
         return np.asarray(obs, dtype=np.float64)
 
     def snapshot(self) -> SimState:
-        physics = np.empty(self.state_size, dtype=np.float64)
-        mujoco.mj_getState(self._model, self._data, physics, _INTEGRATION)
+        integration = np.empty(self._integration_size, dtype=np.float64)
+        mujoco.mj_getState(self._model, self._data, integration, _INTEGRATION)
+        physics = np.concatenate([integration, *(field.ravel() for field in self._derived)])
         elapsed = self._time_limit._elapsed_steps if self._time_limit else 0
         return SimState(backend=self.backend, elapsed_steps=int(elapsed or 0), physics=physics)
 
@@ -105,14 +122,21 @@ class MujocoSimulator:
         if state.physics.shape != (self.state_size,):
             raise RestoreError(
                 f"start.physics has {state.physics.size} values; {self.env_id} needs {self.state_size} "
-                "(mj_getState with mjSTATE_INTEGRATION)"
+                f"(mjSTATE_INTEGRATION state, then {', '.join(DERIVED_FIELDS)})"
             )
         if self.max_episode_steps is not None and state.elapsed_steps >= self.max_episode_steps:
             raise RestoreError(
                 f"start.elapsed_steps {state.elapsed_steps} is at or past the time limit {self.max_episode_steps}"
             )
-        mujoco.mj_setState(self._model, self._data, np.array(state.physics, dtype=np.float64), _INTEGRATION)
+        physics = np.array(state.physics, dtype=np.float64)
+        integration = physics[: self._integration_size]
+        mujoco.mj_setState(self._model, self._data, integration, _INTEGRATION)
         mujoco.mj_forward(self._model, self._data)
+        mujoco.mj_setState(self._model, self._data, integration, _INTEGRATION)  # the warm start again
+        offset = self._integration_size
+        for field in self._derived:
+            field.flat[:] = physics[offset : offset + field.size]
+            offset += field.size
         if self._time_limit is not None:
             self._time_limit._elapsed_steps = state.elapsed_steps  # type: ignore[assignment]
         return np.asarray(self.env.unwrapped._get_obs(), dtype=np.float64)  # type: ignore[attr-defined]

@@ -138,7 +138,7 @@ class Teacher:
                 are "equal", and Boltzmann choices are made on differences in units of it.
         """
         difference = first - second
-        if abs(difference) < self.config.equal_fraction * scale:
+        if difference == 0 or abs(difference) < self.config.equal_fraction * scale:
             return Preference.EQUAL
         if self.config.rationality is not None:
             p_first = 1.0 / (1.0 + np.exp(-self.config.rationality * difference / max(scale, 1e-12)))

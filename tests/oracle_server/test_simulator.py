@@ -20,35 +20,6 @@ from protocol import Backend, Segment, SimState
 from tests.conftest import TEST_ENV
 from tests.oracle_server.helpers import ORACLE_ATOL, ORACLE_RTOL, Recording, record, scramble, with_observations
 
-WARMSTART_BUG = (
-    "bug: MujocoSimulator.restore calls mj_forward after mj_setState; mj_forward overwrites the restored "
-    "qacc_warmstart with the freshly solved qacc, so the constraint solver of the next step starts elsewhere "
-    "and the replay drifts (~1e-13 and growing) from the recorded trajectory"
-)
-DERIVED_BUG = (
-    "bug: Ant/Humanoid observations (cfrc_ext; cinert, cvel, qfrc_actuator) and the first step's reward "
-    "(xpos / xipos of the 'before' position) read derived mjData buffers that gymnasium leaves as of the last "
-    "substep and that mjSTATE_INTEGRATION does not hold; restore recomputes them at the restored state instead"
-)
-
-# Which envs the current restore fails on, and why (see the final report of these tests).
-BIT_EXACT_XFAIL = {
-    "HalfCheetah-v5": WARMSTART_BUG,
-    "Walker2d-v5": WARMSTART_BUG,
-    "Hopper-v5": WARMSTART_BUG,
-    "Ant-v5": f"{DERIVED_BUG}; and {WARMSTART_BUG}",
-    "Humanoid-v5": DERIVED_BUG,
-}
-TOLERANCE_XFAIL = {"Ant-v5": DERIVED_BUG, "Humanoid-v5": DERIVED_BUG}
-
-
-def _params(xfails: dict[str, str]) -> list[object]:
-    return [
-        pytest.param(env, marks=pytest.mark.xfail(strict=True, reason=xfails[env])) if env in xfails else env
-        for env in MUJOCO_ENV_IDS
-    ]
-
-
 @pytest.fixture(scope="module")
 def hopper() -> Iterator[MujocoSimulator]:
     sim = make_simulator(TEST_ENV)
@@ -69,7 +40,7 @@ def hopper_recording() -> Recording:
 # --- exact restore -----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("env_id", _params(BIT_EXACT_XFAIL))
+@pytest.mark.parametrize("env_id", MUJOCO_ENV_IDS)
 def test_restore_replays_bit_exactly(env_id: str) -> None:
     """Restored in another simulator that was elsewhere, random actions from a mid-episode state give
     exactly (np.array_equal) the observations and rewards of the original run."""
@@ -86,7 +57,9 @@ def test_restore_replays_bit_exactly(env_id: str) -> None:
                 observations.append(obs)
                 rewards.append(reward)
             expected = [*recording.segment.observations, recording.next_observation]
-            mismatched = [t for t, (a, b) in enumerate(zip(observations, expected, strict=True)) if not np.array_equal(a, b)]
+            mismatched = [
+                t for t, (a, b) in enumerate(zip(observations, expected, strict=True)) if not np.array_equal(a, b)
+            ]
             assert not mismatched, f"seed {seed}: observations differ at steps {mismatched}"
             assert np.array_equal(np.asarray(rewards), recording.rewards), f"seed {seed}: rewards differ"
             # replay() with zero tolerance agrees.
@@ -97,7 +70,7 @@ def test_restore_replays_bit_exactly(env_id: str) -> None:
         replayer.close()
 
 
-@pytest.mark.parametrize("env_id", _params(TOLERANCE_XFAIL))
+@pytest.mark.parametrize("env_id", MUJOCO_ENV_IDS)
 def test_replay_accepts_honest_segments_at_the_oracle_tolerance(env_id: str) -> None:
     """What the oracle relies on: an honestly recorded segment replays within its default tolerance
     and the rewards it computes are the env's."""
@@ -142,7 +115,9 @@ def test_replay_tolerates_noise_below_the_tolerance(hopper: MujocoSimulator, hop
 
 
 @pytest.mark.parametrize("step", [0, 7, 19])
-def test_replay_refuses_a_perturbed_observation(hopper: MujocoSimulator, hopper_recording: Recording, step: int) -> None:
+def test_replay_refuses_a_perturbed_observation(
+    hopper: MujocoSimulator, hopper_recording: Recording, step: int
+) -> None:
     observations = np.array(hopper_recording.segment.observations)
     observations[step, 3] += 1e-3
     with pytest.raises(ReplayMismatch, match=rf"observation {step} does not replay: feature 3"):
@@ -209,9 +184,7 @@ def test_replay_refuses_actions_of_the_wrong_shape(
         replay(hopper, wrong, rtol=ORACLE_RTOL, atol=ORACLE_ATOL)
 
 
-def test_replay_refuses_observations_of_the_wrong_shape(
-    hopper: MujocoSimulator, hopper_recording: Recording
-) -> None:
+def test_replay_refuses_observations_of_the_wrong_shape(hopper: MujocoSimulator, hopper_recording: Recording) -> None:
     segment = hopper_recording.segment
     wide = np.concatenate([segment.observations, segment.observations[:, :1]], axis=1)
     with pytest.raises(ReplayMismatch, match="observations have shape"):
