@@ -37,19 +37,20 @@ class ObsNormalization:
     var: np.ndarray
     clip_obs: float
     epsilon: float
+    count: float = 0.0
+    """How many observations the statistics were computed from (lets training resume)."""
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs)
 
     def save(self, path: Path) -> None:
-        np.savez(path, mean=self.mean, var=self.var, clip_obs=self.clip_obs, epsilon=self.epsilon)
+        np.savez(path, mean=self.mean, var=self.var, clip_obs=self.clip_obs, epsilon=self.epsilon, count=self.count)
 
     @classmethod
     def load(cls, path: Path) -> ObsNormalization:
         with np.load(path, allow_pickle=False) as data:
-            return cls(
-                mean=data["mean"], var=data["var"], clip_obs=float(data["clip_obs"]), epsilon=float(data["epsilon"])
-            )
+            count = float(data["count"]) if "count" in data else 0.0
+            return cls(data["mean"], data["var"], float(data["clip_obs"]), float(data["epsilon"]), count)
 
 
 def normalization_path(model_path: Path) -> Path:

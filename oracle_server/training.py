@@ -47,6 +47,7 @@ def save_expert(model: BaseAlgorithm, path: Path) -> None:
             var=obs_rms.var.copy(),
             clip_obs=float(venv.clip_obs),
             epsilon=float(venv.epsilon),
+            count=float(obs_rms.count),
         ).save(normalization_path(path))
 
 

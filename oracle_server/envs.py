@@ -1,0 +1,35 @@
+"""The paper's ten environments, made the same way everywhere (training, the oracle, learners)."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import gymnasium as gym
+
+MUJOCO_ENV_IDS = ("HalfCheetah-v5", "Walker2d-v5", "Swimmer-v5", "Ant-v5", "Hopper-v5", "Humanoid-v5")
+HIGHWAY_ENV_IDS = ("merge-v0", "highway-fast-v0", "roundabout-v0")
+METAWORLD_ENV_IDS = ("sweep-into-v3",)
+ENV_IDS = (*MUJOCO_ENV_IDS, *HIGHWAY_ENV_IDS, *METAWORLD_ENV_IDS)
+"""Every environment id the project knows (Meta-World by its task name)."""
+
+
+def make_env(env_id: str, seed: int | None = None) -> gym.Env[Any, Any]:
+    """Make one of ``ENV_IDS``.
+
+    Raises:
+        ValueError: an unknown id.
+    """
+    if env_id in MUJOCO_ENV_IDS:
+        return gym.make(env_id)
+    if env_id in HIGHWAY_ENV_IDS:
+        import highway_env  # noqa: F401  (registers the ids)
+
+        with warnings.catch_warnings():  # merge-v0 and roundabout-v0 warn that a v1 exists
+            warnings.simplefilter("ignore")
+            return gym.make(env_id)
+    if env_id in METAWORLD_ENV_IDS:
+        import metaworld  # noqa: F401  (registers Meta-World/MT1)
+
+        return gym.make("Meta-World/MT1", env_name=env_id, seed=seed)
+    raise ValueError(f"unknown environment {env_id!r}; known: {', '.join(ENV_IDS)}")

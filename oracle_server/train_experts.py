@@ -1,0 +1,238 @@
+"""``oracle-train-experts --env Hopper-v5``: train, evaluate and keep an expert ensemble.
+
+For each seed: PPO (or SAC) with the environment's recipe (``data/expert_hyperparams.toml``),
+checkpoints of rising quality along the way (the calibration set samples them), each with its
+observation statistics beside it as a plain ``.npz``. Resumable: a seed with a final model is
+skipped, an interrupted one continues from its latest checkpoint. Bounded: ``--time-limit``
+per seed stops training and keeps what was reached. Then every final model is evaluated over
+``--episodes`` episodes and the best ``--keep`` become the ensemble under
+``<out>/<env>/`` in the layout the oracle loads; ``evaluation.json`` records every score.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
+
+from oracle_server.envs import make_env
+from oracle_server.expert_recipes import ExpertRecipe, load_recipes
+from oracle_server.experts import load_expert, normalization_path
+from oracle_server.training import save_expert
+
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
+
+
+class _CheckpointAndDeadline(BaseCallback):
+    """Saves a checkpoint every ``every`` steps and stops training at ``deadline`` (time.time())."""
+
+    def __init__(self, directory: Path, every: int, deadline: float) -> None:
+        super().__init__()
+        self.directory, self.every, self.deadline = directory, every, deadline
+        self.stopped_by_deadline = False
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.every < self.training_env.num_envs:
+            save_expert(self.model, self.directory / f"step_{self.num_timesteps:09d}.zip")
+        if time.time() > self.deadline:
+            self.stopped_by_deadline = True
+            return False
+        return True
+
+
+def _venv(recipe: ExpertRecipe, seed: int) -> VecEnv:
+    venv: VecEnv = DummyVecEnv([_env_factory(recipe.env_id, seed + i) for i in range(recipe.n_envs)])
+    venv.seed(seed)
+    if recipe.normalize_observations or recipe.normalize_reward:
+        venv = VecNormalize(
+            venv, norm_obs=recipe.normalize_observations, norm_reward=recipe.normalize_reward, gamma=recipe.gamma
+        )
+    return venv
+
+
+def _env_factory(env_id: str, seed: int) -> Callable[[], gym.Env[Any, Any]]:
+    return lambda: make_env(env_id, seed=seed)
+
+
+def _restore_normalization(venv: VecEnv, checkpoint: Path) -> None:
+    stats = normalization_path(checkpoint)
+    if isinstance(venv, VecNormalize) and stats.is_file():
+        with np.load(stats, allow_pickle=False) as data:
+            obs_rms: Any = venv.obs_rms
+            obs_rms.mean, obs_rms.var = data["mean"], data["var"]
+            if "count" in data:
+                obs_rms.count = float(data["count"])
+
+
+def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
+    """Train one seed to ``recipe.timesteps`` or the time limit; return its final model."""
+    final = run_dir / "final.zip"
+    if final.is_file():
+        print(f"  seed {seed}: done already ({final})")
+        return final
+    torch.set_num_threads(1)  # 2-5x faster than 2 threads on this machine at these sizes
+    venv = _venv(recipe, seed)
+    checkpoints = sorted((run_dir / "checkpoints").glob("step_*.zip"))
+    algorithm = ALGORITHMS[recipe.algorithm]
+    if checkpoints:
+        model = algorithm.load(checkpoints[-1], env=venv, device="cpu")
+        _restore_normalization(venv, checkpoints[-1])
+        print(f"  seed {seed}: resuming from {checkpoints[-1].name} ({model.num_timesteps:,} steps)")
+    else:
+        model = algorithm(  # type: ignore[call-arg]
+            "MlpPolicy",
+            venv,
+            gamma=recipe.gamma,
+            seed=seed,
+            device="cpu",
+            verbose=0,
+            policy_kwargs=recipe.sb3_policy_kwargs(),
+            **recipe.algorithm_kwargs,
+        )
+    remaining = recipe.timesteps - model.num_timesteps
+    callback = _CheckpointAndDeadline(
+        run_dir / "checkpoints", max(recipe.timesteps // 10, 1), time.time() + time_limit_s
+    )
+    started = time.perf_counter()
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False, progress_bar=progress_bar)
+    save_expert(model, run_dir / "checkpoints" / f"step_{model.num_timesteps:09d}.zip")
+    if callback.stopped_by_deadline:
+        print(f"  seed {seed}: stopped by the time limit at {model.num_timesteps:,} steps; rerun to continue")
+    save_expert(model, final)
+    (run_dir / "training.json").write_text(
+        json.dumps(
+            {
+                "timesteps": int(model.num_timesteps),
+                "wall_s": time.perf_counter() - started,
+                "stopped_by_time_limit": callback.stopped_by_deadline,
+            },
+            indent=2,
+        )
+    )
+    venv.close()
+    return final
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Scores of one policy over several episodes (deterministic actions)."""
+
+    returns: list[float]
+    mean: float
+    std: float
+    success_rate: float | None
+
+
+def evaluate(model_path: Path, env_id: str, episodes: int, seed: int) -> Evaluation:
+    expert = load_expert(model_path)
+    env = make_env(env_id, seed=seed)
+    returns, successes = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, total, success = False, 0.0, False
+        while not done:
+            action = expert.act(np.asarray(obs, dtype=np.float64)[None])[0]
+            obs, reward, terminated, truncated, info = env.step(action)
+            total += float(reward)
+            success = success or bool(info.get("success", False))
+            done = terminated or truncated
+        returns.append(total)
+        successes.append(success)
+    env.close()
+    is_metaworld = "success" in info
+    return Evaluation(
+        returns=returns,
+        mean=float(np.mean(returns)),
+        std=float(np.std(returns)),
+        success_rate=float(np.mean(successes)) if is_metaworld else None,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="oracle-train-experts",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--seeds", type=int, default=5, help="seeds to train (the paper keeps the best 4 of 5)")
+    parser.add_argument("--keep", type=int, default=4, help="best experts kept in the ensemble")
+    parser.add_argument("--out", type=Path, default=Path("expert_training"), help="training runs and the ensemble")
+    parser.add_argument("--time-limit", type=float, default=20.0, help="minutes of training per seed at most")
+    parser.add_argument("--timesteps", type=int, default=None, help="override the recipe's timesteps")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per expert")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    recipes = load_recipes()
+    if args.env not in recipes:
+        print(f"oracle-train-experts: no recipe for {args.env!r}; known: {', '.join(recipes)}", file=sys.stderr)
+        return 2
+    recipe = recipes[args.env]
+    if args.timesteps is not None:
+        recipe = ExpertRecipe(**{**asdict(recipe), "timesteps": args.timesteps})
+    env_dir = args.out / args.env
+    print(
+        f"{args.env}: {recipe.algorithm.upper()} x {args.seeds} seeds, {recipe.timesteps:,} steps each "
+        f"(at most {args.time_limit:g} min per seed), keeping the best {args.keep}"
+    )
+    finals = {
+        seed: train_seed(recipe, seed, env_dir / "runs" / f"seed{seed}", args.time_limit * 60, not args.no_progress)
+        for seed in range(args.seeds)
+    }
+    scores: dict[str, Any] = {}
+    for seed, path in finals.items():
+        evaluation = evaluate(path, args.env, args.episodes, seed=10_000 + seed)
+        training = json.loads((path.parent / "training.json").read_text())
+        scores[f"seed{seed}"] = {**asdict(evaluation), **training}
+        print(f"  seed {seed}: {evaluation.mean:.1f} ± {evaluation.std:.1f} over {args.episodes} episodes")
+    ranked = sorted(finals, key=lambda s: scores[f"seed{s}"]["mean"], reverse=True)
+    kept = ranked[: args.keep]
+    # The ensemble lies where the oracle looks: <out>/<env>/*.zip and <out>/<env>/checkpoints/.
+    ensemble_dir = env_dir
+    for stale in [*ensemble_dir.glob("*.zip"), *ensemble_dir.glob("*.npz"), *ensemble_dir.glob("checkpoints/*")]:
+        stale.unlink()
+    for seed in kept:
+        run_dir = env_dir / "runs" / f"seed{seed}"
+        _copy_expert(run_dir / "final.zip", ensemble_dir / f"{recipe.algorithm}_seed{seed}.zip")
+        for checkpoint in sorted((run_dir / "checkpoints").glob("step_*.zip")):
+            _copy_expert(checkpoint, ensemble_dir / "checkpoints" / f"seed{seed}_{checkpoint.name}")
+    record = {
+        "env_id": args.env,
+        "algorithm": recipe.algorithm,
+        "timesteps": recipe.timesteps,
+        "gamma": recipe.gamma,
+        "episodes": args.episodes,
+        "kept": [f"seed{s}" for s in kept],
+        "experts": scores,
+        "paper_expert_scores": list(recipe.paper_expert_scores),
+        "source": recipe.source,
+    }
+    (env_dir / "evaluation.json").write_text(json.dumps(record, indent=2) + "\n")
+    print(f"ensemble of {len(kept)} in {ensemble_dir}: oracle-server --env {args.env} --expert-dir {args.out}")
+    return 0
+
+
+def _copy_expert(source: Path, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_bytes(source.read_bytes())
+    stats = normalization_path(source)
+    if stats.is_file():
+        normalization_path(target).write_bytes(stats.read_bytes())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
