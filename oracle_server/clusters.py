@@ -18,9 +18,15 @@ from pathlib import Path
 
 import numpy as np
 from sklearn.cluster import MiniBatchKMeans
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 log = logging.getLogger(__name__)
+
+_BLAS = ThreadpoolController()
+"""Inspected once: limiting threads through it is cheap, a fresh ``threadpool_limits`` is not."""
+
+_FLUSH = object()
+"""Queue marker: apply every pending step now."""
 
 
 @dataclass(frozen=True)
@@ -101,6 +107,7 @@ class StateActionClusters:
         n_clusters: k (capped by the number of initial steps).
         buffer_size: most steps kept; beyond it, reservoir sampling keeps a uniform sample.
         refit_every: new steps between full re-fits.
+        min_update: new steps gathered before an incremental update (flush and stop apply the rest).
         seed: k-means and reservoir seed.
         path: where the model and buffer persist (None: not persisted).
     """
@@ -114,6 +121,7 @@ class StateActionClusters:
         n_clusters: int,
         buffer_size: int,
         refit_every: int,
+        min_update: int = 1000,
         seed: int,
         path: Path | None,
     ) -> None:
@@ -123,7 +131,8 @@ class StateActionClusters:
         self._refit_every = refit_every
         self._rng = np.random.default_rng(seed)
         self._path = path
-        self._incoming: queue.Queue[tuple[np.ndarray, np.ndarray] | None] = queue.Queue(maxsize=1024)
+        self._incoming: queue.Queue[tuple[np.ndarray, np.ndarray] | object | None] = queue.Queue(maxsize=1024)
+        self._min_update = min_update
         self._state_lock = threading.Lock()  # buffer and k-means: the updating thread vs. save()
         self._thread: threading.Thread | None = None
         self._model: ClusterModel
@@ -189,22 +198,24 @@ class StateActionClusters:
         """
         if self._thread is None:
             raise RuntimeError("clusters: start() the background thread before flush()")
+        self._incoming.put(_FLUSH)
         self._incoming.join()
 
     def _run(self) -> None:
+        # Steps are applied in updates of at least `min_update` pairs (or on flush and stop): one
+        # update per small segment would compete with answering for the interpreter.
+        pending: list[tuple[np.ndarray, np.ndarray]] = []
         while True:
-            batches = [self._incoming.get()]
-            # Coalesce whatever else is waiting: one update for many small batches.
-            while batches[-1] is not None and not self._incoming.empty():
-                batches.append(self._incoming.get_nowait())
-            data = [b for b in batches if b is not None]
+            item = self._incoming.get()
             try:
-                if data:
-                    self._update_safely(data)
+                if isinstance(item, tuple):
+                    pending.append(item)
+                if pending and (item is None or item is _FLUSH or sum(len(r) for _, r in pending) >= self._min_update):
+                    self._update_safely(pending)
+                    pending = []
             finally:
-                for _ in batches:
-                    self._incoming.task_done()
-            if batches[-1] is None:
+                self._incoming.task_done()
+            if item is None:
                 return
 
     def _update_safely(self, batches: list[tuple[np.ndarray, np.ndarray]]) -> None:
@@ -214,7 +225,7 @@ class StateActionClusters:
         for attempt in attempts:
             try:
                 # One BLAS/OpenMP thread: the worker processes need the cores more than k-means does.
-                with self._state_lock, threadpool_limits(1):
+                with self._state_lock, _BLAS.limit(limits=1):
                     self._update(np.concatenate([raw for raw, _ in attempt]), np.concatenate([r for _, r in attempt]))
                 if attempt is batches:
                     return
