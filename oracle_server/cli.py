@@ -160,7 +160,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_ARGUMENTS
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        # Never take a lock inside a signal handler: the interrupted main thread may hold the
+        # event's own lock (inside stop.wait), and set() would then deadlock. A thread sets it.
+        signal.signal(sig, lambda *_: threading.Thread(target=stop.set, daemon=True).start())
     try:
         serve(oracle_config, service_config, stop)
     except (ValueError, OSError, zenoh.ZError) as error:

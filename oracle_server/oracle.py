@@ -169,7 +169,10 @@ class Oracle:
 
     @property
     def feedback_types(self) -> tuple[FeedbackType, ...]:
-        return tuple(FeedbackType)
+        """The types it can answer: all six with experts, the four that need none without."""
+        if self.info.expert_names:
+            return tuple(FeedbackType)
+        return tuple(t for t in FeedbackType if t not in (FeedbackType.DEMONSTRATION, FeedbackType.CORRECTION))
 
     def _rating(self, query: RatingQuery) -> RatingReply:
         rewards = self.pool.replay_segments(query.segments)()

@@ -38,6 +38,7 @@ from protocol import (
     decode,
     encode,
 )
+from protocol.codec import peek_query_id
 from protocol.messages import check_id
 
 log = logging.getLogger(__name__)
@@ -95,7 +96,9 @@ class OracleService:
         """Declare publishers, queryables, the status key and the liveliness token (last: once it is
         visible, the answerer is ready)."""
         aid = self.config.answerer_id
-        for feedback_type in self.oracle.feedback_types:
+        # Every type gets a queryable, so a type the oracle cannot serve (no experts) gets a clear
+        # error reply; the status lists only the types it serves.
+        for feedback_type in FeedbackType:
             self._publishers[feedback_type] = session.declare_publisher(
                 self.keys.feedback(feedback_type), encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK
             )
@@ -133,20 +136,16 @@ class OracleService:
             if admitted:
                 self._pending += 1
         if not admitted:
-            self._reply_error(
-                query,
-                None,
-                feedback_type,
-                ErrorCode.OVERLOADED,
-                f"{self._pending} queries pending (limit {self.config.max_pending}); retry later",
-                received,
-            )
+            message = f"queue full (limit {self.config.max_pending} pending queries); retry later or elsewhere"
+            self._reply_error(query, _peek_id(query), feedback_type, ErrorCode.OVERLOADED, message, received)
             return
         try:
             self._threads.submit(self._serve, feedback_type, query, received)
-        except RuntimeError:  # shutting down
+        except RuntimeError:  # the pool is shut down: we are stopping
             self._release()
-            self._reply_error(query, None, feedback_type, ErrorCode.OVERLOADED, "the oracle is shutting down", received)
+            self._reply_error(
+                query, _peek_id(query), feedback_type, ErrorCode.OVERLOADED, "the oracle is shutting down", received
+            )
 
     def _on_status(self, query: zenoh.Query) -> None:
         with query:
@@ -163,7 +162,7 @@ class OracleService:
 
     def _serve(self, feedback_type: FeedbackType, query: zenoh.Query, received: float) -> None:
         query_id: str | None = None
-        record: FeedbackRecord | None = None
+        released = False
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             message = decode(payload)
@@ -176,25 +175,43 @@ class OracleService:
                 )
             asked = cast(Query, message)
             reply = self.oracle.answer(asked)
-            query.reply(query.key_expr, encode(reply), encoding=MSGPACK)
-            query.drop()  # the final reply goes out now, not after the publication below
+            data = encode(reply)
             latency = time.perf_counter() - received
             self.stats.record(feedback_type, latency, None)
-            record = FeedbackRecord(
-                env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
-            )
+            # Free the slot before the asker can see the reply, so its next query finds it free.
+            self._release()
+            released = True
+            query.reply(query.key_expr, data, encoding=MSGPACK)
+            query.drop()  # the final reply goes out now, not after the publication below
         except ProtocolError as error:
-            self._reply_error(query, error.query_id or query_id, feedback_type, error.code, error.message, received)
+            self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
+            return
         except OracleError as error:
-            self._reply_error(query, query_id, feedback_type, error.code, error.message, received)
+            self._fail(query, query_id, feedback_type, error.code, error.message, received, released)
+            return
         except Exception as error:  # any other failure is ours: log it, answer, keep serving
             log.exception("internal error answering a %s query", feedback_type.value)
-            message_text = f"internal error ({type(error).__name__}: {error}); logged by the oracle"
-            self._reply_error(query, query_id, feedback_type, ErrorCode.INTERNAL, message_text, received)
-        finally:
+            text = f"internal error ({type(error).__name__}: {error}); logged by the oracle"
+            self._fail(query, query_id, feedback_type, ErrorCode.INTERNAL, text, received, released)
+            return
+        record = FeedbackRecord(
+            env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
+        )
+        self._publish(feedback_type, record)
+
+    def _fail(
+        self,
+        query: zenoh.Query,
+        query_id: str | None,
+        feedback_type: FeedbackType,
+        code: ErrorCode,
+        message: str,
+        received: float,
+        released: bool,
+    ) -> None:
+        if not released:
             self._release()
-        if record is not None:
-            self._publish(feedback_type, record)
+        self._reply_error(query, query_id, feedback_type, code, message, received)
 
     def _publish(self, feedback_type: FeedbackType, record: FeedbackRecord) -> None:
         try:
@@ -213,13 +230,13 @@ class OracleService:
     ) -> None:
         """Send an error as the final reply of ``query``."""
         error = ErrorReply(query_id=_valid_id(query_id), answerer=self.config.answerer_id, code=code, message=message)
+        self.stats.record(feedback_type, time.perf_counter() - received, code)
         try:
             query.reply(query.key_expr, encode(error), encoding=MSGPACK)
         except Exception:  # the asker may be gone; nothing else to do
             log.warning("could not send a %s error reply", code.value, exc_info=True)
         finally:
             query.drop()
-        self.stats.record(feedback_type, time.perf_counter() - received, code)
 
     def _release(self) -> None:
         with self._pending_lock:
@@ -232,3 +249,8 @@ def _valid_id(query_id: str | None) -> str:
         return check_id("query_id", query_id)
     except ValidationError:
         return "unknown"
+
+
+def _peek_id(query: zenoh.Query) -> str | None:
+    """The query id of a payload that is not decoded (an overloaded server answers without parsing)."""
+    return peek_query_id(query.payload.to_bytes()) if query.payload is not None else None

@@ -205,8 +205,8 @@ def _check_observations(got: np.ndarray, expected: np.ndarray, *, rtol: float, a
     t = int(np.argmin(close.all(axis=1)))
     worst = int(np.argmax(np.abs(got[t] - expected[t])))
     raise ReplayMismatch(
-        f"observation {t} does not replay: feature {worst} is {expected[t].flat[worst]!r} in the segment, "
-        f"{got[t].flat[worst]!r} in the simulator (rtol {rtol}, atol {atol})"
+        f"observation {t} does not replay: feature {worst} is {float(expected[t].flat[worst])!r} in the segment, "
+        f"{float(got[t].flat[worst])!r} in the simulator (rtol {rtol}, atol {atol})"
     )
 
 

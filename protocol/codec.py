@@ -387,6 +387,28 @@ def encode(message: Message) -> bytes:
     return data
 
 
+def peek_query_id(data: bytes) -> str | None:
+    """The top-level ``query_id`` of an encoded message, read without decoding anything else.
+
+    For answers given before a message is decoded (e.g. ``overloaded``); None when the bytes are not
+    a map with a string ``query_id`` within the size limits.
+    """
+    if len(data) > MAX_MESSAGE_BYTES:
+        return None
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=MAX_MESSAGE_BYTES)
+    unpacker.feed(data)
+    try:
+        for _ in range(min(unpacker.read_map_header(), 64)):
+            key = unpacker.unpack()
+            if key == "query_id":
+                value = unpacker.unpack()
+                return value if isinstance(value, str) and 0 < len(value) <= MAX_STRING_LENGTH else None
+            unpacker.skip()
+    except Exception:  # any malformed input: there is no readable id
+        return None
+    return None
+
+
 def decode(data: bytes) -> Message:
     """Decode msgpack bytes into a message, validating everything.
 
@@ -410,7 +432,7 @@ def decode(data: bytes) -> Message:
             max_ext_len=0,
         )
     except Exception as error:  # msgpack raises many types (ValueError, ExtraData, FormatError...)
-        raise DecodeError(f"not valid msgpack: {error}") from None
+        raise DecodeError(f"not valid msgpack: {error or type(error).__name__}") from None
     query_id = wire.get("query_id") if isinstance(wire, dict) else None
     query_id = query_id if isinstance(query_id, str) and 0 < len(query_id) <= MAX_STRING_LENGTH else None
     try:

@@ -137,7 +137,10 @@ def _check_int(name: str, value: object, *, minimum: int | None = None, maximum:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValidationError(f"{name}: expected an integer, got {type(value).__name__}")
     if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
-        raise ValidationError(f"{name}: {value} outside [{minimum}, {maximum}]")
+        if minimum is not None and maximum is not None:
+            raise ValidationError(f"{name}: {value} outside [{minimum}, {maximum}]")
+        bound = f"at least {minimum}" if minimum is not None else f"at most {maximum}"
+        raise ValidationError(f"{name}: {value} must be {bound}")
     return int(value)
 
 

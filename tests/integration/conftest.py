@@ -82,6 +82,8 @@ def start_server(
     port = free_port()
     command = [
         sys.executable,
+        "-X",
+        "faulthandler",  # SIGABRT on a hang dumps every thread's stack into the log
         "-m",
         "oracle_server.cli",
         "--env",
@@ -164,10 +166,15 @@ def stop_server(server: ServerProcess, timeout: float = STOP_TIMEOUT_S) -> int:
     try:
         code = process.wait(timeout)
     except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGABRT)  # faulthandler writes the stacks, then the process dies
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(5)
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGKILL)
         process.wait()
-        pytest.fail(f"oracle-server did not exit within {timeout} s of SIGTERM (killed):\n{server.log()}")
+        pytest.fail(
+            f"oracle-server did not exit within {timeout} s of SIGTERM (aborted):\n{server.log(last_lines=200)}"
+        )
     # The workers are in the server's process group: they must be gone soon after it.
     deadline = time.monotonic() + 5.0
     while _group_alive(process.pid):

@@ -8,6 +8,7 @@ msgpack directly.
 from __future__ import annotations
 
 import random
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -19,6 +20,7 @@ import pytest
 import protocol as p
 from oracle_server.ask import one_query_per_type
 from oracle_server.client import FeedbackClient
+from oracle_server.simulator import make_simulator
 from protocol import ErrorCode, FeedbackType
 from protocol.limits import MAX_ARRAY_ELEMENTS, MAX_ITEMS, MAX_MESSAGE_BYTES
 from tests.conftest import TEST_ENV
@@ -26,6 +28,18 @@ from tests.integration.conftest import MAIN_ANSWERER, pack, to_wire, wire_array
 
 QUERY_ID = "bad-1"
 """The id of every tampered query that still has a readable, valid one."""
+
+
+def _physics_size() -> int:
+    sim = make_simulator(TEST_ENV)
+    try:
+        return sim.state_size
+    finally:
+        sim.close()
+
+
+PHYSICS_SIZE = _physics_size()
+"""Length of ``SimState.physics`` that the oracle's simulator of ``TEST_ENV`` takes."""
 
 
 def base_query(segments: list[p.Segment]) -> p.RatingQuery:
@@ -217,7 +231,7 @@ CASES = [
     ),
     Bad(
         "integer-physics",
-        tampered(_set((*SEGMENT0, "start", "physics"), wire_array(np.zeros(58, dtype=np.int64)))),
+        tampered(_set((*SEGMENT0, "start", "physics"), wire_array(np.zeros(PHYSICS_SIZE, dtype=np.int64)))),
         BAD_REQUEST,
         ("start.physics", "dtype"),
     ),
@@ -265,7 +279,7 @@ CASES = [
     ),
     Bad(
         "nan-physics",
-        tampered(_set((*SEGMENT0, "start", "physics"), wire_array(np.full(58, np.nan)))),
+        tampered(_set((*SEGMENT0, "start", "physics"), wire_array(np.full(PHYSICS_SIZE, np.nan)))),
         BAD_REQUEST,
         ("start.physics", "NaN"),
     ),
@@ -286,7 +300,7 @@ CASES = [
         "physics-of-the-wrong-size",
         tampered(_set((*SEGMENT0, "start", "physics"), lambda s: wire_array(s[0].start.physics[:-3].copy()))),
         NO_REPLAY,
-        ("item 0", "start.physics", "55 values", "needs 58"),
+        ("item 0", "start.physics", f"{PHYSICS_SIZE - 3} values", f"needs {PHYSICS_SIZE}"),
     ),
     Bad(
         "start-past-the-time-limit",
@@ -333,6 +347,22 @@ CASES = [
         key=FeedbackType.DESCRIPTION,
     ),
     Bad(
+        "comparison-second-segment-does-not-replay",
+        tampered(_set(("pairs", 0, 1, "observations"), _observations_with((2, 0), 5.0, segment=1)), query="comparison"),
+        NO_REPLAY,
+        ("item 0", "second segment", "observation 2"),
+        key=FeedbackType.COMPARISON,
+    ),
+    Bad(
+        "descriptive-preference-first-segment-does-not-replay",
+        tampered(
+            _set(("pairs", 0, 0, "observations"), _observations_with((0, 4), 5.0)), query="descriptive_preference"
+        ),
+        NO_REPLAY,
+        ("item 0", "first segment", "observation 0"),
+        key=FeedbackType.DESCRIPTIVE_PREFERENCE,
+    ),
+    Bad(
         "demonstration-horizon-0",
         tampered(_set(("horizon",), 0), query="demonstration"),
         BAD_REQUEST,
@@ -350,7 +380,7 @@ CASES = [
         "demonstration-from-a-wrong-size-state",
         tampered(_set(("starts", 0, "physics"), wire_array(np.zeros(3))), query="demonstration"),
         NO_REPLAY,
-        ("item 0", "needs 58"),
+        ("item 0", f"needs {PHYSICS_SIZE}"),
         key=FeedbackType.DEMONSTRATION,
     ),
     Bad(
@@ -373,7 +403,7 @@ def assert_still_serving(client: FeedbackClient, segments: list[p.Segment], tag:
 def test_the_cases_are_what_they_say(segments: list[p.Segment]) -> None:
     """The tampered payloads differ from a valid query only where intended (the valid one decodes)."""
     assert isinstance(p.decode(tampered(lambda w, s: None)(segments)), p.RatingQuery)
-    assert len(segments[0].start.physics) == 58  # type: ignore[arg-type]
+    assert len(segments[0].start.physics) == PHYSICS_SIZE  # type: ignore[arg-type]
     assert len({case.name for case in CASES}) == len(CASES)
 
 
@@ -445,12 +475,19 @@ def test_randomly_corrupted_queries_never_get_an_internal_error(
 
 
 def test_the_error_replies_are_counted_in_the_status(client: FeedbackClient, segments: list[p.Segment]) -> None:
-    before = client.status(MAIN_ANSWERER)
-    assert before is not None
+    def bad_requests() -> int:
+        status = client.status(MAIN_ANSWERER)
+        assert status is not None
+        errors = status.details["errors"]
+        assert isinstance(errors, dict)
+        return int(errors.get("bad_request", 0))
+
+    before = bad_requests()
     for case in CASES[:3]:
+        assert case.code is BAD_REQUEST
         client.ask_bytes(case.build(segments), case.key, MAIN_ANSWERER)
-    after = client.status(MAIN_ANSWERER)
-    assert after is not None
-    errors_before, errors_after = before.details["errors"], after.details["errors"]
-    assert isinstance(errors_before, dict) and isinstance(errors_after, dict)
-    assert errors_after["bad_request"] == errors_before.get("bad_request", 0) + 3
+    # The count is updated just after the error reply goes out: give it a moment.
+    deadline = time.monotonic() + 5
+    while (count := bad_requests()) < before + 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert count == before + 3

@@ -58,23 +58,24 @@ def test_sigterm_finishes_the_query_in_flight_withdraws_the_token_and_exits_0(
                 assert events == [(zenoh.SampleKind.PUT, keys.alive(TEST_ENV, aid))]
                 assert list(client.answerers()) == [aid]
 
-                # A query that takes a while (256 segments to replay) is in flight when SIGTERM comes.
-                slow = p.RatingQuery("in-flight", TEST_ENV, segments=tuple(segments * 64))
-                pending = session.get(
-                    keys.query(TEST_ENV, FeedbackType.RATING, aid), payload=p.encode(slow), encoding=MSGPACK, timeout=60
-                )
+                # Two queries that take a while (256 segments to replay each, on one worker) are in
+                # flight when SIGTERM comes: both must still be answered.
+                slow = [p.RatingQuery(f"in-flight-{i}", TEST_ENV, segments=tuple(segments * 64)) for i in range(2)]
+                key = keys.query(TEST_ENV, FeedbackType.RATING, aid)
+                in_flight = [session.get(key, payload=p.encode(q), encoding=MSGPACK, timeout=60) for q in slow]
 
                 def in_progress() -> bool:
                     status = client.status(aid, timeout=1)
-                    return status is not None and status.details["pending"] == 1
+                    return status is not None and status.details["pending"] >= 1  # type: ignore[operator]
 
-                assert _wait_for(in_progress, timeout=10), "the slow query never showed as pending"
+                assert _wait_for(in_progress, timeout=10), "the slow queries never showed as pending"
                 server.process.send_signal(signal.SIGTERM)
-                replies = _decode_all(list(pending))
-                assert len(replies) == 1, replies
-                reply = replies[0]
-                assert isinstance(reply, p.RatingReply), reply
-                assert reply.query_id == "in-flight" and len(reply.ratings) == len(slow.segments)
+                for query, handle in zip(slow, in_flight, strict=True):
+                    replies = _decode_all(list(handle))
+                    assert len(replies) == 1, replies
+                    reply = replies[0]
+                    assert isinstance(reply, p.RatingReply), reply
+                    assert reply.query_id == query.query_id and len(reply.ratings) == len(query.segments)
 
                 assert _wait_for(lambda: len(events) >= 2, timeout=10), events
                 assert events[1] == (zenoh.SampleKind.DELETE, keys.alive(TEST_ENV, aid))
@@ -165,11 +166,6 @@ def test_overload_gets_overloaded_replies_loses_nothing_and_recovers(
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: the overloaded error reply carries query_id 'unknown' although the payload has a valid one "
-    "(service._admit answers before decoding anything)",
-)
 def test_overloaded_replies_carry_the_query_id(
     overloadable: tuple[str, zenoh.Session], segments: list[p.Segment]
 ) -> None:
@@ -181,21 +177,27 @@ def test_overloaded_replies_carry_the_query_id(
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: the pending slot is released after the final reply goes out (service._serve), so a client "
-    "that asks one query at a time is sometimes told 'overloaded'",
-)
 def test_one_query_at_a_time_is_never_overloaded(
     overloadable: tuple[str, zenoh.Session], segments: list[p.Segment]
 ) -> None:
     aid, session = overloadable
     client = FeedbackClient(session, TEST_ENV)
     outcomes: Counter[str] = Counter()
-    for i in range(300):
-        reply = client.ask(p.RatingQuery(f"one-by-one-{i}", TEST_ENV, segments=(segments[i % 4],)), aid)
-        outcomes[reply.code.value if isinstance(reply, p.ErrorReply) else "reply"] += 1
-    print("OUTCOMES", outcomes)
+    done = threading.Event()
+
+    def watch_status() -> None:  # a dashboard polling the status key (not a query: not counted as pending)
+        while not done.is_set():
+            client.status(aid, timeout=5)
+
+    watcher = threading.Thread(target=watch_status)
+    watcher.start()
+    try:
+        for i in range(300):
+            reply = client.ask(p.RatingQuery(f"one-by-one-{i}", TEST_ENV, segments=(segments[i % 4],)), aid)
+            outcomes[reply.code.value if isinstance(reply, p.ErrorReply) else "reply"] += 1
+    finally:
+        done.set()
+        watcher.join()
     assert outcomes == {"reply": 300}
 
 

@@ -203,8 +203,20 @@ def test_status_reports_calibration_clusters_experts_counts_and_latencies(
         assert not isinstance(client.ask(query, MAIN_ANSWERER), p.ErrorReply)
     refused = client.ask(p.RatingQuery("status-bad", "Walker2d-v5", segments=(segments[0],)), MAIN_ANSWERER)
     assert isinstance(refused, p.ErrorReply)
-    status = client.status(MAIN_ANSWERER)
-    assert status is not None
+
+    def counted(status: p.AnswererStatus) -> int:
+        replies, errors = status.details["replies"], status.details["errors"]
+        assert isinstance(replies, dict) and isinstance(errors, dict)
+        return sum(replies.values()) + sum(errors.values())
+
+    # The counts are updated just after each reply goes out: wait for the last one.
+    deadline = time.monotonic() + 5
+    while True:
+        status = client.status(MAIN_ANSWERER)
+        assert status is not None
+        if counted(status) >= counted(before) + 7 or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
     assert status.answerer == MAIN_ANSWERER
     assert status.env_id == TEST_ENV
     assert set(status.feedback_types) == set(FeedbackType)
@@ -227,9 +239,10 @@ def test_status_reports_calibration_clusters_experts_counts_and_latencies(
     assert isinstance(before_replies, dict) and isinstance(before_errors, dict)
     for feedback_type in FeedbackType:
         t = feedback_type.value
-        assert replies[t] >= before_replies.get(t, 0) + 1, t
+        assert replies[t] == before_replies.get(t, 0) + 1, t
         assert 0 < latency[t]["p50_ms"] <= latency[t]["p99_ms"] < 30_000, t
-    assert errors["wrong_environment"] >= before_errors.get("wrong_environment", 0) + 1
+    assert errors["wrong_environment"] == before_errors.get("wrong_environment", 0) + 1
+    assert counted(status) == counted(before) + 7
     answered = details["answered"]
     assert isinstance(answered, dict)
     assert all(answered[t.value] >= 1 for t in FeedbackType)
@@ -274,12 +287,14 @@ def test_four_threads_asking_at_once_all_get_their_own_replies(
             assert all(r is not None and 1 <= r <= 10 for r in reply.ratings)
 
 
-def test_a_query_over_the_message_limit_fails_in_the_client_before_sending(client: FeedbackClient) -> None:
+def test_a_query_over_the_message_limit_fails_in_the_client_before_sending(
+    client: FeedbackClient, segments: list[p.Segment]
+) -> None:
     # 1000 steps of 3999 float64 features: 32 MB, a valid segment but over MAX_MESSAGE_BYTES.
     huge = p.Segment(
         observations=np.zeros((1000, 3999)),
         actions=np.zeros((1000, 3)),
-        start=p.SimState(p.Backend.MUJOCO, 0, physics=np.zeros(58)),
+        start=segments[0].start,
     )
     with pytest.raises(p.ProtocolError, match="exceeds the limit"):
         client.ask(p.RatingQuery("too-big", TEST_ENV, segments=(huge,)), MAIN_ANSWERER)

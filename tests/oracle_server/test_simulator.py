@@ -20,6 +20,7 @@ from protocol import Backend, Segment, SimState
 from tests.conftest import TEST_ENV
 from tests.oracle_server.helpers import ORACLE_ATOL, ORACLE_RTOL, Recording, record, scramble, with_observations
 
+
 @pytest.fixture(scope="module")
 def hopper() -> Iterator[MujocoSimulator]:
     sim = make_simulator(TEST_ENV)

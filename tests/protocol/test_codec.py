@@ -584,7 +584,7 @@ def test_query_id_is_not_recovered_when_unreadable() -> None:
         (p.DemonstrationQuery("q", "e", (Make.mujoco_state(),), 5), ("horizon",), 0, "horizon: 0 outside [1, 1000]"),
         (p.DemonstrationQuery("q", "e", (Make.mujoco_state(),), 5), ("horizon",), 1001, "horizon: 1001 outside"),
         (p.DemonstrationQuery("q", "e", (Make.mujoco_state(),), 5), ("horizon",), "5", "horizon: expected an integer"),
-        (Make.rating_query(), (*SEG, "start", "elapsed_steps"), -1, "start.elapsed_steps: -1 outside"),
+        (Make.rating_query(), (*SEG, "start", "elapsed_steps"), -1, "start.elapsed_steps: -1 must be at least 0"),
         (Make.rating_query(), (*SEG, "start", "elapsed_steps"), 1.0, "start.elapsed_steps: expected an integer"),
         (Make.rating_query(), ("segments",), {"0": 1}, "segments: expected a list"),
         (p.CorrectionReply("q", "a", (p.Correction(None),)), ("corrections", 0), {}, "correction: missing field(s)"),
@@ -598,7 +598,7 @@ def test_query_id_is_not_recovered_when_unreadable() -> None:
             p.DescriptionReply("q", "a", (Make.description(),)),
             ("descriptions", 0, "clusters", 0, "size"),
             -3,
-            "cluster.size: -3 outside",
+            "cluster.size: -3 must be at least 0",
         ),
     ],
 )

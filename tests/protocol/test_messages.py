@@ -94,7 +94,7 @@ def test_segment_holds_a_read_only_copy() -> None:
         ({"backend": p.Backend.MUJOCO, "physics": np.array([0.0, np.nan])}, "start.physics: contains NaN"),
         (
             {"backend": p.Backend.HIGHWAY, "reset_seed": -1, "action_history": np.zeros(0, np.int64)},
-            r"start.reset_seed: -1 outside \[0, None\]",
+            "start.reset_seed: -1 must be at least 0",
         ),
         (
             {"backend": p.Backend.HIGHWAY, "reset_seed": 1, "action_history": np.zeros(2)},
@@ -242,8 +242,8 @@ def test_description_refuses() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "fragment"),
     [
-        ({"cluster_id": -1}, r"cluster.cluster_id: -1 outside"),
-        ({"size": -1}, "cluster.size: -1 outside"),
+        ({"cluster_id": -1}, "cluster.cluster_id: -1 must be at least 0"),
+        ({"size": -1}, "cluster.size: -1 must be at least 0"),
         ({"reward": float("nan")}, "cluster.reward: must be finite"),
         ({"reward": "high"}, "cluster.reward: expected a number"),
         ({"mean_observation": np.array([np.inf])}, "cluster.mean_observation: contains NaN"),
