@@ -17,14 +17,13 @@ from typing import Any
 import numpy as np
 
 from oracle_server.calibration import CalibrationSet, RatingBins, ReturnWindow, build_calibration_set
-from oracle_server.clusters import ClusterModel, StateActionClusters
+from oracle_server.clusters import StateActionClusters
 from oracle_server.config import OracleConfig
 from oracle_server.experts import ExpertFiles
 from oracle_server.ground_truth import GroundTruthPool, ItemError
 from oracle_server.simulator import Rollout
 from oracle_server.teacher import Teacher
 from protocol import (
-    ClusterDescription,
     ComparisonQuery,
     ComparisonReply,
     Correction,
@@ -301,21 +300,18 @@ class Oracle:
 
         def describe(segment: Segment) -> Description:
             assignments = self.clusters.assign(segment.observations, segment.actions, model)
-            clusters = tuple(self._cluster_description(model, int(i), judged(int(i))) for i in np.unique(assignments))
-            return Description(assignments=assignments, clusters=clusters)
+            ids = np.unique(assignments)
+            counts = np.maximum(model.counts[ids], 1)[:, None]
+            return Description(
+                assignments=assignments,
+                cluster_ids=ids,
+                mean_observations=(model.sums_obs[ids] / counts).reshape(len(ids), *self.info.obs_shape),
+                mean_actions=(model.sums_act[ids] / counts).reshape(len(ids), *self.info.action_shape),
+                rewards=np.array([judged(int(i)) for i in ids]),
+                sizes=model.counts[ids].astype(np.int64),
+            )
 
         return describe, self.teacher.skip_threshold(populated)
-
-    def _cluster_description(self, model: ClusterModel, i: int, reward: float) -> ClusterDescription:
-        mean_action = model.mean_action(i)
-        action_shape = self.info.action_shape
-        return ClusterDescription(
-            cluster_id=i,
-            mean_observation=model.mean_observation(i).reshape(self.info.obs_shape),
-            mean_action=mean_action.reshape(action_shape) if action_shape else mean_action.reshape(()),
-            reward=reward,
-            size=int(model.counts[i]),
-        )
 
     def _observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None) -> None:
         """Let the rating bins and the k-means buffer follow the segments the oracle was asked about."""

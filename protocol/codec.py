@@ -20,7 +20,6 @@ from protocol.messages import (
     SCHEMA_VERSION,
     AnswererStatus,
     Backend,
-    ClusterDescription,
     ComparisonQuery,
     ComparisonReply,
     Correction,
@@ -105,40 +104,16 @@ def _pair_from_wire(wire: Any) -> tuple[Segment, Segment]:
     return (_segment_from_wire(wire[0]), _segment_from_wire(wire[1]))
 
 
-def _cluster_to_wire(cluster: ClusterDescription) -> dict[str, Any]:
-    return {
-        "cluster_id": cluster.cluster_id,
-        "mean_observation": encode_array(cluster.mean_observation),
-        "mean_action": encode_array(cluster.mean_action),
-        "reward": cluster.reward,
-        "size": cluster.size,
-    }
-
-
-def _cluster_from_wire(wire: Any) -> ClusterDescription:
-    fields = _map("cluster", wire, required={"cluster_id", "mean_observation", "mean_action", "reward", "size"})
-    return ClusterDescription(
-        cluster_id=fields["cluster_id"],
-        mean_observation=decode_array("cluster.mean_observation", fields["mean_observation"]),
-        mean_action=decode_array("cluster.mean_action", fields["mean_action"]),
-        reward=fields["reward"],
-        size=fields["size"],
-    )
+_DESCRIPTION_COLUMNS = ("assignments", "cluster_ids", "mean_observations", "mean_actions", "rewards", "sizes")
 
 
 def _description_to_wire(description: Description) -> dict[str, Any]:
-    return {
-        "assignments": encode_array(description.assignments),
-        "clusters": [_cluster_to_wire(c) for c in description.clusters],
-    }
+    return {name: encode_array(getattr(description, name)) for name in _DESCRIPTION_COLUMNS}
 
 
 def _description_from_wire(wire: Any) -> Description:
-    fields = _map("description", wire, required={"assignments", "clusters"})
-    return Description(
-        assignments=decode_array("description.assignments", fields["assignments"]),
-        clusters=tuple(_cluster_from_wire(c) for c in _list("description.clusters", fields["clusters"])),
-    )
+    fields = _map("description", wire, required=set(_DESCRIPTION_COLUMNS))
+    return Description(**{name: decode_array(f"description.{name}", fields[name]) for name in _DESCRIPTION_COLUMNS})
 
 
 def _correction_to_wire(correction: Correction) -> dict[str, Any]:

@@ -300,7 +300,7 @@ QUERY_TYPES: dict[FeedbackType, type] = {
 
 @dataclass(frozen=True)
 class ClusterDescription:
-    """One cluster of (state, action) pairs as the answerer sees it.
+    """One cluster of (state, action) pairs as the answerer sees it (one row of a ``Description``).
 
     Attributes:
         cluster_id: index of the cluster in the answerer's current clustering (ids are only
@@ -327,31 +327,91 @@ class ClusterDescription:
 
 @dataclass(frozen=True)
 class Description:
-    """The description of one segment's (s, a) pairs.
+    """The description of one segment's (s, a) pairs, column by column (one row per cluster).
+
+    Columnar on purpose: a segment touches tens of clusters, and one array per field keeps
+    encoding and decoding a few arrays long instead of two arrays per cluster.
 
     Attributes:
-        assignments: ``(T,)`` int64, for each pair the ``cluster_id`` it falls in.
-        clusters: one description per distinct cluster in ``assignments``, in ascending id order.
+        assignments: ``(T,)`` int64, for each pair the id of the cluster it falls in.
+        cluster_ids: ``(k,)`` int64, the distinct ids in ``assignments``, ascending.
+        mean_observations: ``(k, *obs_shape)`` float64, mean raw observation of each cluster's members.
+        mean_actions: ``(k, act_dim)`` float64 (continuous) or ``(k,)`` float64 (discrete: mean index).
+        rewards: ``(k,)`` float64, the judged per-step reward of each cluster.
+        sizes: ``(k,)`` int64, members of each cluster when it was described.
     """
 
     assignments: np.ndarray
-    clusters: tuple[ClusterDescription, ...]
+    cluster_ids: np.ndarray
+    mean_observations: np.ndarray
+    mean_actions: np.ndarray
+    rewards: np.ndarray
+    sizes: np.ndarray
 
     def __post_init__(self) -> None:
         assignments = check_array("description.assignments", self.assignments, ndim=1, kind="i")
-        if not isinstance(self.clusters, tuple) or not all(isinstance(c, ClusterDescription) for c in self.clusters):
+        ids = check_array("description.cluster_ids", self.cluster_ids, ndim=1, kind="i")
+        observations = check_array("description.mean_observations", self.mean_observations, kind="f")
+        actions = check_array("description.mean_actions", self.mean_actions, kind="f")
+        rewards = check_array("description.rewards", self.rewards, ndim=1, kind="f")
+        sizes = check_array("description.sizes", self.sizes, ndim=1, kind="i")
+        k = len(ids)
+        for name, column in (
+            ("mean_observations", observations),
+            ("mean_actions", actions),
+            ("rewards", rewards),
+            ("sizes", sizes),
+        ):
+            if column.ndim == 0 or len(column) != k:
+                raise ValidationError(f"description.{name}: expected {k} rows (one per cluster id), got {column.shape}")
+        if k and ((ids < 0).any() or (np.diff(ids) <= 0).any()):
+            raise ValidationError("description.cluster_ids: must be non-negative, distinct and ascending")
+        if (sizes < 0).any():
+            raise ValidationError("description.sizes: must be non-negative")
+        missing = np.setdiff1d(assignments, ids)
+        if len(missing):
+            raise ValidationError(f"description: assignments name clusters {missing.tolist()} that are not described")
+        for name, value in (
+            ("assignments", assignments),
+            ("cluster_ids", ids),
+            ("mean_observations", observations),
+            ("mean_actions", actions),
+            ("rewards", rewards),
+            ("sizes", sizes),
+        ):
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def from_clusters(cls, assignments: np.ndarray, clusters: tuple[ClusterDescription, ...]) -> Description:
+        """Build it from one ``ClusterDescription`` per cluster (in ascending id order)."""
+        if not isinstance(clusters, tuple) or not all(isinstance(c, ClusterDescription) for c in clusters):
             raise ValidationError("description.clusters: expected a tuple of ClusterDescription")
-        ids = {c.cluster_id for c in self.clusters}
-        missing = set(np.unique(assignments).tolist()) - ids
-        if missing:
-            raise ValidationError(f"description: assignments name clusters {sorted(missing)} that are not described")
-        object.__setattr__(self, "assignments", assignments)
+        if not clusters:
+            raise ValidationError("description.clusters: at least one cluster is needed to know the shapes")
+        return cls(
+            assignments=assignments,
+            cluster_ids=np.array([c.cluster_id for c in clusters], dtype=np.int64),
+            mean_observations=np.stack([np.asarray(c.mean_observation, np.float64) for c in clusters]),
+            mean_actions=np.stack([np.asarray(c.mean_action, np.float64) for c in clusters]),
+            rewards=np.array([c.reward for c in clusters], dtype=np.float64),
+            sizes=np.array([c.size for c in clusters], dtype=np.int64),
+        )
+
+    @property
+    def clusters(self) -> tuple[ClusterDescription, ...]:
+        """One ``ClusterDescription`` per row (a convenience view; the columns are the data)."""
+        return tuple(
+            ClusterDescription(
+                int(i), self.mean_observations[r], self.mean_actions[r], float(self.rewards[r]), int(self.sizes[r])
+            )
+            for r, i in enumerate(self.cluster_ids)
+        )
 
     @property
     def reward(self) -> float:
         """The region's judged reward: the mean over its pairs of their cluster's reward."""
-        by_id = {c.cluster_id: c.reward for c in self.clusters}
-        return float(np.mean([by_id[int(i)] for i in self.assignments]))
+        rows = np.searchsorted(self.cluster_ids, self.assignments)
+        return float(self.rewards[rows].mean())
 
 
 @dataclass(frozen=True)

@@ -65,7 +65,7 @@ class Make:
             p.ClusterDescription(cid, np.full(obs_shape, cid / 3.0), mean_action, reward=0.1 * (cid + 1), size=10 + cid)
             for cid in (0, 3)
         )
-        return p.Description(assignments, clusters)
+        return p.Description.from_clusters(assignments, clusters)
 
     @staticmethod
     def rating_query(**segment_kwargs: Any) -> p.RatingQuery:

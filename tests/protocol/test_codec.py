@@ -442,8 +442,9 @@ def test_non_finite_physics_and_cluster_reward() -> None:
     expect_decode_error(pack(wire), BAD, "start.physics: contains NaN")
 
     wire = to_wire(p.DescriptionReply("q", "a", (Make.description(),)))
-    wire["descriptions"][0]["clusters"][1]["reward"] = float("inf")
-    expect_decode_error(pack(wire), BAD, "cluster.reward: must be finite")
+    rewards = wire["descriptions"][0]["rewards"]
+    rewards["data"] = np.array([0.1, np.inf]).tobytes()
+    expect_decode_error(pack(wire), BAD, "description.rewards: contains NaN or infinite values")
 
 
 def _set_array(wire_array: dict[str, Any], array: np.ndarray) -> None:
@@ -596,9 +597,9 @@ def test_query_id_is_not_recovered_when_unreadable() -> None:
         ),
         (
             p.DescriptionReply("q", "a", (Make.description(),)),
-            ("descriptions", 0, "clusters", 0, "size"),
-            -3,
-            "cluster.size: -3 must be at least 0",
+            ("descriptions", 0, "sizes"),
+            {"dtype": "<i8", "shape": [2], "data": np.array([-3, 1], np.int64).tobytes()},
+            "description.sizes: must be non-negative",
         ),
     ],
 )

@@ -230,13 +230,13 @@ def test_description_reward_is_the_mean_over_pairs() -> None:
 def test_description_refuses() -> None:
     cluster = p.ClusterDescription(0, np.zeros(4), np.zeros(2), 0.5, 3)
     with _refused(r"description: assignments name clusters \[1, 2\] that are not described"):
-        p.Description(np.array([0, 1, 2]), (cluster,))
+        p.Description.from_clusters(np.array([0, 1, 2]), (cluster,))
     with _refused("description.assignments: expected 1 dimensions"):
-        p.Description(np.zeros((2, 1), np.int64), (cluster,))
+        p.Description.from_clusters(np.zeros((2, 1), np.int64), (cluster,))
     with _refused("description.assignments: dtype float64 not allowed"):
-        p.Description(np.zeros(2), (cluster,))
+        p.Description.from_clusters(np.zeros(2), (cluster,))
     with _refused("description.clusters: expected a tuple of ClusterDescription"):
-        p.Description(np.zeros(2, np.int64), [cluster])  # type: ignore[arg-type]
+        p.Description.from_clusters(np.zeros(2, np.int64), [cluster])  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(
