@@ -261,6 +261,8 @@ def main() -> int:
                 f"{len(oracle.info.expert_names)} experts, {args.workers} workers, {args.queries} queries per type"
             )
             results = measure(args.env, oracle, client, session, args.answerer, args.queries, segments)
+            status = client.status(args.answerer)
+            server_side: dict[str, dict[str, float]] = status.details["latency"] if status else {}  # type: ignore[assignment]
         oracle.close()
         oracle = None
         one = throughput(args.env, oracle_port, args.answerer, 1, args.seconds)
@@ -282,12 +284,15 @@ def main() -> int:
     }
     print(
         f"\n{'type':<23} {'bytes q/r':>13} {'zenoh p50/p99 us':>18} {'in-proc p50/p99':>17} "
-        f"{'echo p50/p99':>15} {'(z-i)/echo':>10}"
+        f"{'echo p50/p99':>15} {'(z-i)/echo':>10} {'server p50':>10}"
     )
     for feedback_type, s in results.items():
         z, i, e = _percentiles(s.zenoh), _percentiles(s.in_process), _percentiles(s.echo)
         ratio = (z["p50_us"] - i["p50_us"]) / e["p50_us"]
+        # The server's own p50 (decode + answer + encode, from its status): what it adds around the call.
+        server_us = float(server_side.get(feedback_type.value, {}).get("p50_ms", float("nan"))) * 1e3
         report["types"][feedback_type.value] = {  # type: ignore[index]
+            "server_side_p50_us": server_us,
             "zenoh": z,
             "in_process": i,
             "echo": e,
@@ -298,6 +303,7 @@ def main() -> int:
         print(
             f"{feedback_type.value:<23} {s.query_bytes:>6}/{s.reply_bytes:<6} {z['p50_us']:>8.0f}/{z['p99_us']:<9.0f}"
             f" {i['p50_us']:>7.0f}/{i['p99_us']:<9.0f} {e['p50_us']:>6.0f}/{e['p99_us']:<8.0f} {ratio:>10.2f}"
+            f" {server_us:>10.0f}"
         )
     report["throughput"] = {"one_client_qps": one, "four_clients_qps": four, "speedup": four / one}
     print(f"\nrating throughput: 1 client {one:.0f} q/s, 4 clients {four:.0f} q/s, speed-up {four / one:.2f}x")
