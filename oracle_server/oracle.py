@@ -236,7 +236,7 @@ class Oracle:
     def _description(self, query: DescriptionQuery) -> DescriptionReply:
         rewards = self.pool.replay_segments(query.segments)()
         rng = self.teacher.rng(query.query_id)
-        describe, threshold = self._describer(rng)
+        describe, threshold, _ = self._describer(rng)
         descriptions = [describe(s) for s in query.segments]
         items = tuple(None if self.teacher.skip(d.reward, threshold) else d for d in descriptions)
         self._observe(query.segments, rewards, None)
@@ -246,10 +246,9 @@ class Oracle:
         segments = [s for pair in query.pairs for s in pair]
         rewards = self._replay_pairs(segments)
         rng = self.teacher.rng(query.query_id)
-        describe, threshold = self._describer(rng)
+        describe, threshold, scale = self._describer(rng)
         descriptions = [describe(s) for s in segments]
         values = np.array([d.reward for d in descriptions])
-        scale = float(self.clusters.model.mean_rewards().std())
         # Values are already noisy (per cluster, in describe): no second perturbation here.
         preferences = self._prefer_pairs(values, values, scale, threshold, rng)
         items = tuple(
@@ -281,9 +280,10 @@ class Oracle:
                 preferences.append(self.teacher.prefer(noisy[i], noisy[i + 1], scale, rng))
         return tuple(preferences)
 
-    def _describer(self, rng: np.random.Generator) -> tuple[Callable[[Segment], Description], float | None]:
+    def _describer(self, rng: np.random.Generator) -> tuple[Callable[[Segment], Description], float | None, float]:
         """A function describing a segment's pairs under one cluster model, with the cluster rewards
-        of that model perturbed once for the whole query; and the skip threshold on them."""
+        of that model perturbed once for the whole query; the skip threshold on those rewards; and
+        their std (the scale of "equal" region comparisons), all from the same model."""
         model = self.clusters.model
         true_rewards = model.mean_rewards()
         populated = true_rewards[model.counts > 0]
@@ -311,7 +311,7 @@ class Oracle:
                 sizes=model.counts[ids].astype(np.int64),
             )
 
-        return describe, self.teacher.skip_threshold(populated)
+        return describe, self.teacher.skip_threshold(populated), float(true_rewards.std())
 
     def _observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None) -> None:
         """Let the rating bins and the k-means buffer follow the segments the oracle was asked about."""
