@@ -4,7 +4,9 @@ For each feedback type, in one run and interleaved query by query (the machine i
 noisy: only ratios within a run mean much):
 
 - zenoh: a query to ``oracle-server`` in another process, encode to decode on the asking side;
-- in-process: ``Oracle.answer`` of the same query in this process (same workers, same state);
+- in-process: ``Oracle.answer`` of the same query, timed inside a third process that holds an
+  oracle of its own (same workers, same state; not in the asking process, whose interpreter its
+  background threads would otherwise share);
 - echo: a bare Zenoh get to an echo process, sending the same query bytes and getting back as
   many bytes as the oracle's reply.
 
@@ -39,7 +41,7 @@ from oracle_server.experts import ExpertFiles
 from oracle_server.oracle import Oracle
 from oracle_server.training import train_expert
 from oracle_server.transport import MSGPACK, zenoh_config
-from protocol import ErrorReply, FeedbackType, Query, RatingQuery, encode
+from protocol import ErrorReply, FeedbackType, Query, RatingQuery, decode, encode
 
 ECHO_KEY = "bench/echo"
 
@@ -89,6 +91,62 @@ def client_loop(env_id: str, port: int, answerer: str, seconds: float, seed: int
         print(json.dumps({"answered": count, "seconds": seconds}), flush=True)
 
 
+def run_in_process(env_id: str, expert_dir: Path, state_dir: Path, workers: int) -> None:
+    """Answer queries read from stdin with ``Oracle.answer``; write the seconds each call took.
+
+    The in-process oracle lives in its own process, so its workers and background threads do not
+    share an interpreter with the asking client (which a learner would not either).
+    Framing: a 4-byte little-endian length, then the encoded query; the reply is one text line.
+    """
+    oracle = Oracle.create(
+        OracleConfig(env_id=env_id, expert_dir=expert_dir, state_dir=state_dir, n_workers=workers), "oracle-local"
+    )
+    try:
+        print("ready", flush=True)
+        while header := sys.stdin.buffer.read(4):
+            query = decode(sys.stdin.buffer.read(int.from_bytes(header, "little")))
+            started = time.perf_counter()
+            oracle.answer(query)  # type: ignore[arg-type]
+            print(time.perf_counter() - started, flush=True)
+    finally:
+        oracle.close()
+
+
+class InProcessRunner:
+    """Talks to a ``run_in_process`` subprocess."""
+
+    def __init__(self, env_id: str, expert_dir: Path, state_dir: Path, workers: int) -> None:
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--in-process-runner",
+                "--env",
+                env_id,
+                "--expert-dir",
+                str(expert_dir),
+                "--state-dir",
+                str(state_dir),
+                "--workers",
+                str(workers),
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+        )
+        assert self.proc.stdout is not None and self.proc.stdout.readline().strip() == b"ready"
+
+    def answer_seconds(self, payload: bytes) -> float:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(len(payload).to_bytes(4, "little") + payload)
+        self.proc.stdin.flush()
+        return float(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(timeout=60)
+
+
 # --- measurement -------------------------------------------------------------------------------
 
 
@@ -107,7 +165,13 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 
 
 def measure(
-    env_id: str, oracle: Oracle, client: FeedbackClient, session: zenoh.Session, answerer: str, n: int, segments: list
+    env_id: str,
+    runner: InProcessRunner,
+    client: FeedbackClient,
+    session: zenoh.Session,
+    answerer: str,
+    n: int,
+    segments: list,
 ) -> dict[FeedbackType, Series]:
     results: dict[FeedbackType, Series] = {}
     for feedback_type in FeedbackType:
@@ -121,10 +185,7 @@ def measure(
             if isinstance(reply, ErrorReply):
                 raise RuntimeError(f"{feedback_type.value}: {reply.code.value}: {reply.message}")
             reply_size = len(encode(reply))
-            in_process_query = replace(query, query_id=f"i{rep}")  # type: ignore[type-var]
-            started = time.perf_counter()
-            oracle.answer(in_process_query)
-            in_process_s = time.perf_counter() - started
+            in_process_s = runner.answer_seconds(encode(replace(query, query_id=f"i{rep}")))  # type: ignore[type-var]
             started = time.perf_counter()
             echoed = list(session.get(ECHO_KEY, payload=payload, attachment=str(reply_size).encode(), timeout=10))
             echo_s = time.perf_counter() - started
@@ -190,12 +251,17 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("bench/results/oracle_latency.json"))
     parser.add_argument("--serve-echo", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--client-loop", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--in-process-runner", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--state-dir", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--answerer", default="oracle-bench", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.serve_echo:
         serve_echo(args.port)
+        return 0
+    if args.in_process_runner:
+        run_in_process(args.env, args.expert_dir, args.state_dir, args.workers)
         return 0
     if args.client_loop:
         client_loop(args.env, args.port, args.answerer, args.seconds, args.seed)
@@ -236,7 +302,7 @@ def main() -> int:
         ]
     )
     echo = start([sys.executable, __file__, "--serve-echo", "--port", str(echo_port)])
-    oracle = None
+    runner = None
     try:
         config = zenoh_config("peer", connect=[f"tcp/127.0.0.1:{oracle_port}", f"tcp/127.0.0.1:{echo_port}"])
         with zenoh.open(config) as session:
@@ -249,27 +315,23 @@ def main() -> int:
             assert echo.stdout is not None and echo.stdout.readline().strip() == "ready"
             # The in-process oracle starts from a copy of the server's state, so both answer alike.
             shutil.copytree(work / "server_state", work / "local_state")
-            oracle = Oracle.create(
-                OracleConfig(
-                    env_id=args.env, expert_dir=expert_dir, state_dir=work / "local_state", n_workers=args.workers
-                ),
-                "oracle-local",
-            )
+            runner = InProcessRunner(args.env, expert_dir, work / "local_state", args.workers)
             segments = random_segments(args.env, 2, 50, seed=0)
             print(
                 f"{args.env}: segments of {[len(s) for s in segments]} steps (random behaviour), "
-                f"{len(oracle.info.expert_names)} experts, {args.workers} workers, {args.queries} queries per type"
+                f"{len(ExpertFiles.find(expert_dir, args.env).experts)} experts, {args.workers} workers, "
+                f"{args.queries} queries per type"
             )
-            results = measure(args.env, oracle, client, session, args.answerer, args.queries, segments)
+            results = measure(args.env, runner, client, session, args.answerer, args.queries, segments)
             status = client.status(args.answerer)
             server_side: dict[str, dict[str, float]] = status.details["latency"] if status else {}  # type: ignore[assignment]
-        oracle.close()
-        oracle = None
+        runner.close()
+        runner = None
         one = throughput(args.env, oracle_port, args.answerer, 1, args.seconds)
         four = throughput(args.env, oracle_port, args.answerer, 4, args.seconds)
     finally:
-        if oracle is not None:
-            oracle.close()
+        if runner is not None:
+            runner.close()
         for proc in (server, echo):
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=60)

@@ -10,7 +10,9 @@ that the thread swaps in atomically. The model and buffer persist on disk.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import queue
 import threading
 from dataclasses import dataclass
@@ -24,6 +26,11 @@ log = logging.getLogger(__name__)
 
 _BLAS = ThreadpoolController()
 """Inspected once: limiting threads through it is cheap, a fresh ``threadpool_limits`` is not."""
+
+BACKGROUND_NICE = 10
+"""Nice value of the updating thread (re-fits are CPU-heavy; queries must not wait on them)."""
+REFIT_MAX_ITER = 20
+"""Iterations of a warm-started re-fit (it starts from the current centres, so few are needed)."""
 
 _FLUSH = object()
 """Queue marker: apply every pending step now."""
@@ -81,10 +88,19 @@ class Features:
         return (raw - self.mean) / self.std
 
 
-def nearest(centers: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Index of the nearest centre for each row of ``x``, ``(n,)`` int64."""
-    distances = (x**2).sum(1)[:, None] - 2 * x @ centers.T + (centers**2).sum(1)[None, :]
-    return np.argmin(distances, axis=1).astype(np.int64)
+def nearest(centers: np.ndarray, x: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """Index of the nearest centre for each row of ``x``, ``(n,)`` int64.
+
+    Rows go in chunks, so the ``(chunk, k)`` distance matrix bounds the memory (a whole buffer of
+    200k pairs against 1000 centres would be 1.6 GB at once).
+    """
+    squared_centers = (centers**2).sum(1)[None, :]
+    labels = np.empty(len(x), dtype=np.int64)
+    for start in range(0, len(x), chunk):
+        rows = x[start : start + chunk]
+        # |x|^2 is the same for every centre of a row, so it does not change the argmin.
+        labels[start : start + chunk] = np.argmin(squared_centers - 2 * rows @ centers.T, axis=1)
+    return labels
 
 
 def _statistics(
@@ -202,6 +218,9 @@ class StateActionClusters:
         self._incoming.join()
 
     def _run(self) -> None:
+        # Linux nice values are per thread: let answering threads and workers win the cores.
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
         # Steps are applied in updates of at least `min_update` pairs (or on flush and stop): one
         # update per small segment would compete with answering for the interpreter.
         pending: list[tuple[np.ndarray, np.ndarray]] = []
@@ -275,6 +294,7 @@ class StateActionClusters:
                 init=self._model.centers,
                 n_init=1,
                 batch_size=1024,
+                max_iter=REFIT_MAX_ITER,
                 random_state=int(self._rng.integers(2**31)),
             )
         self._kmeans.fit(scaled)
