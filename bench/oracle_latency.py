@@ -155,6 +155,8 @@ class Series:
     zenoh: list[float]
     in_process: list[float]
     echo: list[float]
+    service_overhead: list[float]
+    """Per query: the round trip minus the server's own time for ``Oracle.answer`` (its attachment)."""
     query_bytes: int
     reply_bytes: int
 
@@ -175,13 +177,20 @@ def measure(
 ) -> dict[FeedbackType, Series]:
     results: dict[FeedbackType, Series] = {}
     for feedback_type in FeedbackType:
-        series = Series([], [], [], 0, 0)
+        series = Series([], [], [], [], 0, 0)
+        query_key = client.keys.query(env_id, feedback_type, answerer)
         for rep in range(n + 5):  # 5 warm-up rounds
             query: Query = one_query_per_type(env_id, segments, f"b{rep}")[list(FeedbackType).index(feedback_type)]
             payload = encode(query)
             started = time.perf_counter()
-            reply = client.ask_bytes(payload, feedback_type, answerer)
+            replies = list(session.get(query_key, payload=payload, encoding=MSGPACK, timeout=60))
+            sample = replies[0].ok if replies else None
+            if sample is None:
+                raise RuntimeError(f"{feedback_type.value}: no reply")
+            reply = decode(sample.payload.to_bytes())
             zenoh_s = time.perf_counter() - started
+            attachment = sample.attachment
+            answer_s = float(attachment.to_bytes().decode().removeprefix("answer_s=")) if attachment else float("nan")
             if isinstance(reply, ErrorReply):
                 raise RuntimeError(f"{feedback_type.value}: {reply.code.value}: {reply.message}")
             reply_size = len(encode(reply))
@@ -192,6 +201,7 @@ def measure(
             assert echoed and echoed[0].ok is not None and len(echoed[0].ok.payload.to_bytes()) == reply_size
             if rep >= 5:
                 series.zenoh.append(zenoh_s)
+                series.service_overhead.append(zenoh_s - answer_s)
                 series.in_process.append(in_process_s)
                 series.echo.append(echo_s)
                 series.query_bytes, series.reply_bytes = len(payload), reply_size
@@ -346,15 +356,22 @@ def main() -> int:
     }
     print(
         f"\n{'type':<23} {'bytes q/r':>13} {'zenoh p50/p99 us':>18} {'in-proc p50/p99':>17} "
-        f"{'echo p50/p99':>15} {'(z-i)/echo':>10} {'server p50':>10}"
+        f"{'echo p50/p99':>15} {'(z-i)/echo':>10} {'server p50':>10} {'added p50':>9} {'added/echo':>10}"
     )
     for feedback_type, s in results.items():
         z, i, e = _percentiles(s.zenoh), _percentiles(s.in_process), _percentiles(s.echo)
         ratio = (z["p50_us"] - i["p50_us"]) / e["p50_us"]
-        # The server's own p50 (decode + answer + encode, from its status): what it adds around the call.
+        # Per query, what the service adds to the very call it makes (round trip minus the server's
+        # own Oracle.answer time): free of the compute's run-to-run noise, which the three-way
+        # ratio above is not.
+        overhead = _percentiles(s.service_overhead)
+        per_query_ratio = overhead["p50_us"] / e["p50_us"]
+        # The server's own p50 (decode + answer + encode, from its status).
         server_us = float(server_side.get(feedback_type.value, {}).get("p50_ms", float("nan"))) * 1e3
         report["types"][feedback_type.value] = {  # type: ignore[index]
             "server_side_p50_us": server_us,
+            "service_overhead": overhead,
+            "service_overhead_ratio_p50": per_query_ratio,
             "zenoh": z,
             "in_process": i,
             "echo": e,
@@ -365,7 +382,7 @@ def main() -> int:
         print(
             f"{feedback_type.value:<23} {s.query_bytes:>6}/{s.reply_bytes:<6} {z['p50_us']:>8.0f}/{z['p99_us']:<9.0f}"
             f" {i['p50_us']:>7.0f}/{i['p99_us']:<9.0f} {e['p50_us']:>6.0f}/{e['p99_us']:<8.0f} {ratio:>10.2f}"
-            f" {server_us:>10.0f}"
+            f" {server_us:>10.0f} {overhead['p50_us']:>9.0f} {per_query_ratio:>10.2f}"
         )
     report["throughput"] = {"one_client_qps": one, "four_clients_qps": four, "speedup": four / one}
     print(f"\nrating throughput: 1 client {one:.0f} q/s, 4 clients {four:.0f} q/s, speed-up {four / one:.2f}x")

@@ -174,14 +174,17 @@ class OracleService:
                     code=ErrorCode.UNSUPPORTED_TYPE,
                 )
             asked = cast(Query, message)
+            answer_started = time.perf_counter()
             reply = self.oracle.answer(asked)
+            answer_s = time.perf_counter() - answer_started
             data = encode(reply)
             latency = time.perf_counter() - received
             self.stats.record(feedback_type, latency, None)
             # Free the slot before the asker can see the reply, so its next query finds it free.
             self._release()
             released = True
-            query.reply(query.key_expr, data, encoding=MSGPACK)
+            # The attachment (not part of the message) tells askers how long the answer itself took.
+            query.reply(query.key_expr, data, encoding=MSGPACK, attachment=f"answer_s={answer_s:.9f}".encode())
             query.drop()  # the final reply goes out now, not after the publication below
         except ProtocolError as error:
             self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
