@@ -23,7 +23,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,16 +39,10 @@ from oracle_server.config import OracleConfig
 from oracle_server.experts import ExpertFiles
 from oracle_server.oracle import Oracle
 from oracle_server.training import train_expert
-from oracle_server.transport import MSGPACK, zenoh_config
+from oracle_server.transport import MSGPACK, free_port, zenoh_config
 from protocol import ErrorReply, FeedbackType, Query, RatingQuery, decode, encode
 
 ECHO_KEY = "bench/echo"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # --- helper processes --------------------------------------------------------------------------

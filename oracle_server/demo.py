@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,12 +19,7 @@ from pathlib import Path
 from oracle_server import ask
 from oracle_server.experts import ExpertFiles
 from oracle_server.training import train_expert
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from oracle_server.transport import free_port
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -47,7 +41,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         print(f"trained {path} in {time.perf_counter() - started:.0f} s")
 
-    port = _free_port()
+    port = free_port()
     command = [
         sys.executable,
         "-m",

@@ -23,34 +23,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import PPO, SAC
-from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from oracle_server.envs import make_env
 from oracle_server.expert_recipes import ExpertRecipe, load_recipes
-from oracle_server.experts import load_expert, normalization_path
-from oracle_server.training import save_expert
-
-ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
-
-
-class _CheckpointAndDeadline(BaseCallback):
-    """Saves a checkpoint every ``every`` steps and stops training at ``deadline`` (time.time())."""
-
-    def __init__(self, directory: Path, every: int, deadline: float) -> None:
-        super().__init__()
-        self.directory, self.every, self.deadline = directory, every, deadline
-        self.stopped_by_deadline = False
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps % self.every < self.training_env.num_envs:
-            save_expert(self.model, self.directory / f"step_{self.num_timesteps:09d}.zip")
-        if time.time() > self.deadline:
-            self.stopped_by_deadline = True
-            return False
-        return True
+from oracle_server.experts import ALGORITHMS, load_expert, normalization_path
+from oracle_server.training import Checkpoints, save_expert
 
 
 def _venv(recipe: ExpertRecipe, seed: int) -> VecEnv:
@@ -103,9 +81,7 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
             **recipe.algorithm_kwargs,
         )
     remaining = recipe.timesteps - model.num_timesteps
-    callback = _CheckpointAndDeadline(
-        run_dir / "checkpoints", max(recipe.timesteps // 10, 1), time.time() + time_limit_s
-    )
+    callback = Checkpoints(run_dir / "checkpoints", max(recipe.timesteps // 10, 1), "step", time.time() + time_limit_s)
     started = time.perf_counter()
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False, progress_bar=progress_bar)

@@ -6,6 +6,7 @@ environments come with their own command (experts-and-environments issue).
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import torch
@@ -19,18 +20,28 @@ from stable_baselines3.common.vec_env import VecNormalize
 from oracle_server.experts import ObsNormalization, normalization_path
 
 
-class _Checkpoints(BaseCallback):
-    """Saves the policy and its observation statistics every ``every`` steps."""
+class Checkpoints(BaseCallback):
+    """Saves the policy and its observation statistics every ``every`` steps, as
+    ``<directory>/<prefix>_<steps>.zip``; stops training after ``deadline`` (``time.time()``), if given.
+    """
 
-    def __init__(self, directory: Path, every: int, prefix: str) -> None:
+    def __init__(self, directory: Path, every: int, prefix: str, deadline: float | None = None) -> None:
         super().__init__()
-        self.directory, self.every, self.prefix = directory, every, prefix
+        self.directory, self.every, self.prefix, self.deadline = directory, every, prefix, deadline
+        self.stopped_by_deadline = False
         self._next = every
+
+    def _on_training_start(self) -> None:
+        # Resumed runs start counting from where they are.
+        self._next = (self.num_timesteps // self.every + 1) * self.every
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next:
             self._next += self.every
-            save_expert(self.model, self.directory / f"{self.prefix}_{self.num_timesteps:08d}.zip")
+            save_expert(self.model, self.directory / f"{self.prefix}_{self.num_timesteps:09d}.zip")
+        if self.deadline is not None and time.time() > self.deadline:
+            self.stopped_by_deadline = True
+            return False
         return True
 
 
@@ -74,7 +85,7 @@ def train_expert(
         "MlpPolicy", venv, n_steps=n_steps, batch_size=min(64, n_steps * n_envs), seed=seed, device="cpu", verbose=0
     )
     env_dir = expert_dir / env_id
-    callback = _Checkpoints(env_dir / "checkpoints", max(1, timesteps // max(n_checkpoints, 1)), f"ppo_seed{seed}")
+    callback = Checkpoints(env_dir / "checkpoints", max(1, timesteps // max(n_checkpoints, 1)), f"ppo_seed{seed}")
     model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
     path = env_dir / f"ppo_seed{seed}.zip"
     save_expert(model, path)

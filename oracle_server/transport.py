@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 from collections.abc import Sequence
 
 import zenoh
@@ -28,3 +29,10 @@ def zenoh_config(mode: str = "peer", listen: Sequence[str] = (), connect: Sequen
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
     return config
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for tests, benchmarks and the demo)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import pytest
 
 from oracle_server.training import train_expert
+from oracle_server.transport import free_port
+
+__all__ = ["TEST_ENV", "free_port"]
 
 TEST_ENV = "Hopper-v5"
 """The environment most oracle tests run on (cheap, and it terminates, which tests edge cases)."""
@@ -24,9 +26,3 @@ def tiny_expert_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for seed in (0, 1):
         train_expert(TEST_ENV, directory, timesteps=4096, seed=seed, n_checkpoints=2)
     return directory
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
