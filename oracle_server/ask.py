@@ -42,8 +42,12 @@ def random_segments(env_id: str, n: int, length: int, seed: int) -> list[Segment
     segments: list[Segment] = []
     while len(segments) < n:
         obs = sim.reset(seed=int(rng.integers(2**31)))
+        ended = False
         for _ in range(int(rng.integers(0, 20))):
             obs, _, terminated, truncated = sim.step(sim.action_space.sample())
+            ended = ended or terminated or truncated
+        if ended:  # the episode ended before the segment could start: try another
+            continue
         start, observations, actions = sim.snapshot(), [], []
         for _ in range(length):
             action = sim.action_space.sample()

@@ -6,6 +6,8 @@ actions, checks the observations it gets against the segment's, and computes the
 
 from __future__ import annotations
 
+import copy
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -14,10 +16,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from oracle_server.envs import HIGHWAY_ENV_IDS, MUJOCO_ENV_IDS, make_env
 from protocol import Backend, Segment, SimState
 
-MUJOCO_ENV_IDS = ("HalfCheetah-v5", "Walker2d-v5", "Swimmer-v5", "Ant-v5", "Hopper-v5", "Humanoid-v5")
-"""Environments restored through ``mj_setState`` (INTEGRATION) with the TimeLimit counter."""
+__all__ = ["HIGHWAY_ENV_IDS", "MUJOCO_ENV_IDS"]
+
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 
@@ -149,8 +152,93 @@ class MujocoSimulator:
         self.env.close()
 
 
-Simulator = MujocoSimulator
-"""The simulator type; highway-env and Meta-World backends implement the same methods."""
+class HighwaySimulator:
+    """One highway-env env, restored by replay: ``reset(seed=reset_seed)``, then the actions since.
+
+    highway-env is deterministic given the reset seed, so the seed and the action history are an
+    exact state that can travel safely (a pickled env could not). Replaying costs a step per action
+    (16-20 ms each), so restored states are kept in a small LRU cache of deep copies, which are
+    exact for highway-env and never leave the process.
+
+    Args:
+        env_id: one of ``HIGHWAY_ENV_IDS``.
+        cache_size: restored states kept for reuse.
+    """
+
+    backend = Backend.HIGHWAY
+
+    def __init__(self, env_id: str, cache_size: int = 64) -> None:
+        self.env_id = env_id
+        self.env = make_env(env_id)
+        self.action_space = self.env.action_space
+        self.observation_space = self.env.observation_space
+        self.max_episode_steps: int | None = None  # highway-env ends episodes itself (its "duration")
+        self.state_size = 0
+        self._cache: OrderedDict[tuple[int, tuple[int, ...]], gym.Env[Any, Any]] = OrderedDict()
+        self._cache_size = cache_size
+        self._rng = np.random.default_rng()
+        self._seed = 0
+        self._history: list[int] = []
+        self.reset(seed=0)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Reset with ``seed`` (drawn here when None: a snapshot needs to know it)."""
+        self._seed = int(self._rng.integers(2**31)) if seed is None else int(seed)
+        self._history = []
+        obs, _ = self.env.reset(seed=self._seed)
+        return np.asarray(obs, dtype=np.float64)
+
+    def snapshot(self) -> SimState:
+        history = np.asarray(self._history, dtype=np.int64)
+        return SimState(self.backend, elapsed_steps=len(history), reset_seed=self._seed, action_history=history)
+
+    def restore(self, state: SimState) -> np.ndarray:
+        """Restore ``state`` and return the observation there, ``obs_shape`` float64.
+
+        Raises:
+            RestoreError: another backend, a history of the wrong length, or one whose episode
+                ends before its last action.
+        """
+        if state.backend is not self.backend:
+            raise RestoreError(f"{self.env_id} restores backend 'highway', not {state.backend.value!r}")
+        assert state.reset_seed is not None and state.action_history is not None  # SimState checks
+        history = tuple(int(a) for a in state.action_history)
+        if len(history) != state.elapsed_steps:
+            raise RestoreError(
+                f"start.action_history has {len(history)} actions but elapsed_steps is {state.elapsed_steps}"
+            )
+        if any(not self.action_space.contains(a) for a in history):
+            raise RestoreError(f"start.action_history holds actions outside {self.action_space}")
+        key = (state.reset_seed, history)
+        cached = self._cache.get(key)
+        if cached is not None:
+            self._cache.move_to_end(key)
+            self.env = copy.deepcopy(cached)
+        else:
+            self.env.reset(seed=state.reset_seed)
+            for t, action in enumerate(history):
+                _, _, terminated, truncated, _ = self.env.step(action)
+                if (terminated or truncated) and t < len(history) - 1:
+                    raise RestoreError(f"start.action_history: the episode ended after action {t}")
+            self._cache[key] = copy.deepcopy(self.env)
+            if len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        self._seed, self._history = state.reset_seed, list(history)
+        observation = self.env.unwrapped.observation_type.observe()  # type: ignore[attr-defined]
+        return np.asarray(observation, dtype=np.float64)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        discrete = int(np.asarray(action).reshape(()))
+        obs, reward, terminated, truncated, _ = self.env.step(discrete)
+        self._history.append(discrete)
+        return np.asarray(obs, dtype=np.float64), float(reward), bool(terminated), bool(truncated)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+Simulator = MujocoSimulator | HighwaySimulator
+"""A simulator with exact restore; Meta-World's backend comes next with the same methods."""
 
 
 def make_simulator(env_id: str) -> Simulator:
@@ -161,9 +249,11 @@ def make_simulator(env_id: str) -> Simulator:
     """
     if env_id in MUJOCO_ENV_IDS:
         return MujocoSimulator(env_id)
+    if env_id in HIGHWAY_ENV_IDS:
+        return HighwaySimulator(env_id)
     raise ValueError(
-        f"no exact-restore simulator for {env_id!r}; supported now: {', '.join(MUJOCO_ENV_IDS)} "
-        "(highway-env and Meta-World backends come with the experts-and-environments issue)"
+        f"no exact-restore simulator for {env_id!r}; supported now: {', '.join((*MUJOCO_ENV_IDS, *HIGHWAY_ENV_IDS))} "
+        "(the Meta-World backend comes with the experts-and-environments issue)"
     )
 
 
@@ -179,11 +269,15 @@ def replay(sim: Simulator, segment: Segment, *, rtol: float, atol: float) -> np.
     expected = segment.observations
     if obs.shape != expected.shape[1:]:
         raise ReplayMismatch(f"observations have shape {expected.shape[1:]} per step; {sim.env_id} gives {obs.shape}")
-    if segment.actions.dtype.kind != "f" or segment.actions.shape[1:] != sim.action_space.shape:
+    discrete = isinstance(sim.action_space, gym.spaces.Discrete)
+    wrong_kind = segment.actions.dtype.kind != ("i" if discrete else "f")
+    if wrong_kind or segment.actions.shape[1:] != sim.action_space.shape:
         raise ReplayMismatch(
             f"actions have dtype {segment.actions.dtype} and shape {segment.actions.shape[1:]} per step; "
             f"{sim.env_id} takes {sim.action_space}"
         )
+    if discrete and not all(sim.action_space.contains(int(a)) for a in segment.actions):
+        raise ReplayMismatch(f"actions outside {sim.action_space}")
     rewards = np.empty(len(segment), dtype=np.float64)
     replayed = np.empty(expected.shape, dtype=np.float64)
     for t in range(len(segment)):
