@@ -402,7 +402,11 @@ class Description:
         """One ``ClusterDescription`` per row (a convenience view; the columns are the data)."""
         return tuple(
             ClusterDescription(
-                int(i), self.mean_observations[r], self.mean_actions[r], float(self.rewards[r]), int(self.sizes[r])
+                int(i),
+                np.asarray(self.mean_observations[r]),
+                np.asarray(self.mean_actions[r]),  # a 0-d array for discrete actions
+                float(self.rewards[r]),
+                int(self.sizes[r]),
             )
             for r, i in enumerate(self.cluster_ids)
         )

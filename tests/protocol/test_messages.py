@@ -298,3 +298,17 @@ def test_messages_are_frozen() -> None:
 def test_numpy_integer_ratings_are_stored_as_python_ints() -> None:
     reply = p.RatingReply("q", "a", (np.int64(5), None))
     assert reply.ratings == (5, None) and type(reply.ratings[0]) is int
+
+
+def test_cluster_views_of_discrete_descriptions_hold_arrays() -> None:
+    description = p.Description(
+        assignments=np.array([3, 3], np.int64),
+        cluster_ids=np.array([3], np.int64),
+        mean_observations=np.zeros((1, 5, 5)),
+        mean_actions=np.array([2.5]),  # discrete: the mean action index
+        rewards=np.array([0.2]),
+        sizes=np.array([4], np.int64),
+    )
+    (cluster,) = description.clusters
+    assert cluster.mean_action.shape == () and float(cluster.mean_action) == 2.5
+    assert cluster.mean_observation.shape == (5, 5) and cluster.size == 4
