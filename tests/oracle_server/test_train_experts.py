@@ -1,0 +1,62 @@
+"""oracle-train-experts and oracle-model-card on a tiny budget: layout, resume, evaluation, card."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from oracle_server.expert_recipes import load_recipes
+from oracle_server.experts import ExpertFiles, load_expert
+from oracle_server.model_card import main as model_card
+from oracle_server.train_experts import main as train_experts
+from tests.conftest import TEST_ENV
+
+
+def test_every_environment_has_a_cited_recipe() -> None:
+    recipes = load_recipes()
+    assert len(recipes) == 10
+    for recipe in recipes.values():
+        assert recipe.algorithm in ("ppo", "sac") and recipe.timesteps > 0 and 0 < recipe.gamma <= 1
+        assert recipe.source, f"{recipe.env_id} cites no source"
+        recipe.sb3_policy_kwargs()  # activation names resolve
+
+
+@pytest.mark.slow
+def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = [
+        "--env",
+        TEST_ENV,
+        "--seeds",
+        "2",
+        "--keep",
+        "1",
+        "--timesteps",
+        "2048",
+        "--episodes",
+        "2",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+    ]
+    assert train_experts(args) == 0
+    files = ExpertFiles.find(tmp_path, TEST_ENV)
+    assert len(files.experts) == 1 and files.checkpoints, (
+        "one kept expert, with its checkpoints, where the oracle looks"
+    )
+    assert load_expert(files.experts[0]).normalization is not None
+    record = json.loads((tmp_path / TEST_ENV / "evaluation.json").read_text())
+    assert set(record["experts"]) == {"seed0", "seed1"} and len(record["kept"]) == 1
+    kept = record["kept"][0]
+    assert record["experts"][kept]["mean"] == max(e["mean"] for e in record["experts"].values())
+    assert all(len(e["returns"]) == 2 for e in record["experts"].values())
+
+    capsys.readouterr()
+    assert train_experts(args) == 0  # resumable: finished seeds are not trained again
+    assert capsys.readouterr().out.count("done already") == 2
+
+    card = tmp_path / "experts.md"
+    assert model_card(["--dir", str(tmp_path), "--out", str(card)]) == 0
+    text = card.read_text()
+    assert f"## {TEST_ENV}" in text and "of the paper (target ≥ 80 %)" in text and "Not trained yet" in text
