@@ -141,7 +141,7 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
             )
             try:
                 while not stop.wait(service_config.status_period_s):
-                    oracle.save()
+                    oracle.save(wait=False)  # never delay a stop behind a cluster re-fit
             finally:
                 log.info("shutting down: no new queries, finishing those in flight")
                 service.stop()

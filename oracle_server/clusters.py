@@ -309,12 +309,23 @@ class StateActionClusters:
 
     # --- persistence ----------------------------------------------------------------------------
 
-    def save(self) -> None:
-        """Persist the model and buffer (atomically: write, then rename)."""
-        if self._path is None:
-            return
-        with self._state_lock:
+    def save(self, *, wait: bool = True) -> bool:
+        """Persist the model and buffer (atomically: write, then rename).
+
+        Args:
+            wait: wait for an update in progress; with False, skip the save instead (a re-fit can
+                take a while, and persists itself when it ends).
+
+        Returns:
+            Whether it saved.
+        """
+        if self._path is None or not self._state_lock.acquire(blocking=wait):
+            return False
+        try:
             self._save(self._path)
+        finally:
+            self._state_lock.release()
+        return True
 
     def _save(self, path: Path) -> None:
         m = self._model

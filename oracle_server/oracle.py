@@ -377,14 +377,15 @@ class Oracle:
             "answered": counts,
         }
 
-    def save(self) -> None:
-        """Persist the rating window and the clusters."""
+    def save(self, *, wait: bool = True) -> None:
+        """Persist the rating window and the clusters (``wait=False``: skip the clusters if they are
+        being updated, so a periodic save never stalls the caller behind a re-fit)."""
         path = self._window_path
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
         np.savez(tmp, returns=self.window.values(), online_count=self.window.online_count)
         tmp.replace(path)
-        self.clusters.save()
+        self.clusters.save(wait=wait)
 
     def close(self) -> None:
         """Stop the cluster thread, persist, and stop the workers."""
