@@ -27,6 +27,9 @@ EXIT_OK = 0
 EXIT_BAD_ARGUMENTS = 2
 EXIT_STARTUP_FAILED = 3
 
+STOP_POLL_S = 0.2
+"""How often the main thread looks for a stop request (it also runs the signal handlers)."""
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -140,8 +143,13 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
                 ", ".join(service_config.listen or service_config.connect),
             )
             try:
-                while not stop.wait(service_config.status_period_s):
-                    oracle.save(wait=False)  # never delay a stop behind a cluster re-fit
+                # Short waits: a SIGTERM delivered to one of Zenoh's threads only runs its Python
+                # handler once the main thread wakes, so a long wait would delay the stop by as much.
+                next_save = time.monotonic() + service_config.status_period_s
+                while not stop.wait(STOP_POLL_S):
+                    if time.monotonic() >= next_save:
+                        oracle.save(wait=False)  # never delay a stop behind a cluster re-fit
+                        next_save += service_config.status_period_s
             finally:
                 log.info("shutting down: no new queries, finishing those in flight")
                 service.stop()
