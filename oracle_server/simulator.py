@@ -16,11 +16,10 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from oracle_server.envs import HIGHWAY_ENV_IDS, MUJOCO_ENV_IDS, make_env
+from oracle_server.envs import HIGHWAY_ENV_IDS as HIGHWAY_ENV_IDS
+from oracle_server.envs import MUJOCO_ENV_IDS as MUJOCO_ENV_IDS
+from oracle_server.envs import make_env
 from protocol import Backend, Segment, SimState
-
-__all__ = ["HIGHWAY_ENV_IDS", "MUJOCO_ENV_IDS"]
-
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 
