@@ -34,6 +34,7 @@ import numpy as np
 import zenoh
 
 from oracle_server.ask import one_query_per_type, random_segments
+from oracle_server.cli import server_command
 from oracle_server.client import FeedbackClient
 from oracle_server.config import OracleConfig
 from oracle_server.experts import ExpertFiles
@@ -282,27 +283,14 @@ def main() -> int:
             train_expert(args.env, expert_dir, timesteps=4096, seed=seed, n_checkpoints=2)
     oracle_port, echo_port = free_port(), free_port()
     server = start(
-        [
-            sys.executable,
-            "-m",
-            "oracle_server.cli",
-            "--env",
+        server_command(
             args.env,
-            "--expert-dir",
-            str(expert_dir),
-            "--state-dir",
-            str(work / "server_state"),
-            "--listen",
-            f"tcp/127.0.0.1:{oracle_port}",
-            "--answerer-id",
-            args.answerer,
-            "--workers",
-            str(args.workers),
-            "--max-pending",
-            "256",
-            "--log-level",
-            "WARNING",
-        ]
+            port=oracle_port,
+            answerer_id=args.answerer,
+            expert_dir=expert_dir,
+            state_dir=work / "server_state",
+            extra=["--workers", str(args.workers), "--max-pending", "256", "--log-level", "WARNING"],
+        )
     )
     echo = start([sys.executable, __file__, "--serve-echo", "--port", str(echo_port)])
     runner = None

@@ -91,6 +91,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def server_command(
+    env_id: str, *, port: int, answerer_id: str, expert_dir: Path | None, state_dir: Path, extra: Sequence[str] = ()
+) -> list[str]:
+    """The command line of an ``oracle-server`` in a new Python process, listening on 127.0.0.1:``port``
+    (for the demo, the benchmarks and anything else that starts one)."""
+    command = [
+        sys.executable,
+        "-m",
+        "oracle_server.cli",
+        "--env",
+        env_id,
+        "--state-dir",
+        str(state_dir),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--answerer-id",
+        answerer_id,
+    ]
+    if expert_dir is not None:
+        command += ["--expert-dir", str(expert_dir)]
+    return [*command, *extra]
+
+
 def configs_from_args(args: argparse.Namespace) -> tuple[OracleConfig, ServiceConfig]:
     teacher = TeacherConfig(
         beta=args.beta,

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from oracle_server import ask
+from oracle_server.cli import server_command
 from oracle_server.experts import ExpertFiles
 from oracle_server.training import train_expert
 from oracle_server.transport import free_port
@@ -42,21 +43,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"trained {path} in {time.perf_counter() - started:.0f} s")
 
     port = free_port()
-    command = [
-        sys.executable,
-        "-m",
-        "oracle_server.cli",
-        "--env",
-        args.env,
-        "--expert-dir",
-        str(args.expert_dir),
-        "--state-dir",
-        str(args.state_dir),
-        "--listen",
-        f"tcp/127.0.0.1:{port}",
-        "--answerer-id",
-        "oracle-demo",
-    ]
+    command = server_command(
+        args.env, port=port, answerer_id="oracle-demo", expert_dir=args.expert_dir, state_dir=args.state_dir
+    )
     print("starting:", " ".join(command[2:]))
     server = subprocess.Popen(command)
     try:
