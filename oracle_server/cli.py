@@ -92,12 +92,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def server_command(
-    env_id: str, *, port: int, answerer_id: str, expert_dir: Path | None, state_dir: Path, extra: Sequence[str] = ()
+    env_id: str,
+    *,
+    port: int,
+    answerer_id: str,
+    expert_dir: Path | None,
+    state_dir: Path,
+    extra: Sequence[str] = (),
+    interpreter_options: Sequence[str] = (),
 ) -> list[str]:
     """The command line of an ``oracle-server`` in a new Python process, listening on 127.0.0.1:``port``
-    (for the demo, the benchmarks and anything else that starts one)."""
+    (for the demo, the benchmarks, the tests and anything else that starts one).
+
+    Args:
+        extra: further ``oracle-server`` options.
+        interpreter_options: options of the Python interpreter itself, e.g. ``["-X", "faulthandler"]``.
+    """
     command = [
         sys.executable,
+        *interpreter_options,
         "-m",
         "oracle_server.cli",
         "--env",

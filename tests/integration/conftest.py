@@ -14,7 +14,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ import zenoh
 
 import protocol as p
 from oracle_server.ask import random_segments
+from oracle_server.cli import server_command
 from oracle_server.client import FeedbackClient
 from oracle_server.transport import zenoh_config
 from tests.conftest import TEST_ENV, free_port
@@ -80,25 +80,15 @@ def start_server(
     """Start ``oracle-server`` for ``TEST_ENV`` on a free port; it is not ready yet (see ``wait_ready``)."""
     workdir.mkdir(parents=True, exist_ok=True)
     port = free_port()
-    command = [
-        sys.executable,
-        "-X",
-        "faulthandler",  # SIGABRT on a hang dumps every thread's stack into the log
-        "-m",
-        "oracle_server.cli",
-        "--env",
+    command = server_command(
         TEST_ENV,
-        "--state-dir",
-        str(workdir / "state"),
-        "--listen",
-        f"tcp/127.0.0.1:{port}",
-        "--answerer-id",
-        answerer_id,
-        *SMALL_SERVER,
-        *args,
-    ]
-    if expert_dir is not None:
-        command += ["--expert-dir", str(expert_dir)]
+        port=port,
+        answerer_id=answerer_id,
+        expert_dir=expert_dir,
+        state_dir=workdir / "state",
+        extra=[*SMALL_SERVER, *args],
+        interpreter_options=["-X", "faulthandler"],  # SIGABRT on a hang dumps every thread's stack into the log
+    )
     log_path = workdir / "server.log"
     with log_path.open("wb") as log:
         process = subprocess.Popen(
