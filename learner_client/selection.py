@@ -1,0 +1,211 @@
+"""What to ask next: which feedback type, and about which segments.
+
+Types: random, round robin, a fixed mix, or uncertainty-driven. The uncertainty of a type is the
+spread of its own masks' predictions on candidate behaviour, in units of that type's own running
+std, so ratings (MSE onto [-1, 1]) and preferences (Bradley-Terry utilities) are compared on one
+scale (the authors compared raw uncertainties across types). A type with no model yet is asked
+first. An optional cost per type divides its score (a demonstration costs a person more than a
+rating).
+
+Segments: random, or ensemble disagreement within the chosen type's model (spread of the predicted
+segment return for single-segment types, of the preference probability for pairs), among a random
+candidate subset ``oversample`` times larger than needed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from enum import StrEnum
+
+import numpy as np
+
+from learner_client.envs import RecordedSegment
+from learner_client.joint_reward import JointReward
+from protocol import (
+    ComparisonQuery,
+    CorrectionQuery,
+    DemonstrationQuery,
+    DescriptionQuery,
+    DescriptivePreferenceQuery,
+    FeedbackType,
+    Query,
+    RatingQuery,
+)
+
+PAIR_QUERY_TYPES = (FeedbackType.COMPARISON, FeedbackType.DESCRIPTIVE_PREFERENCE)
+
+
+class TypeChoice(StrEnum):
+    RANDOM = "random"
+    ROUND_ROBIN = "round_robin"
+    MIX = "mix"
+    UNCERTAINTY = "uncertainty"
+
+
+class SegmentChoice(StrEnum):
+    RANDOM = "random"
+    DISAGREEMENT = "disagreement"
+
+
+class PredictionCache:
+    """Per segment and reward-model version: each trained type's predicted return under every mask
+    ``(T, M)`` and the mean over its steps of the spread across masks ``(T,)``. Each segment is
+    scored once per model version however often it is a candidate (selection runs on the agent's
+    thread: it must stay cheap)."""
+
+    def __init__(self) -> None:
+        self._version = -1
+        self._entries: dict[int, tuple[RecordedSegment, np.ndarray, np.ndarray]] = {}  # keeps ids unique
+
+    def get(
+        self, joint_reward: JointReward, segments: Sequence[RecordedSegment]
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(T, M, N)`` returns and ``(T, N)`` spreads of ``segments``, or None before any model."""
+        snapshot = joint_reward.snapshot
+        if snapshot is None or not segments:
+            return None
+        if snapshot.version != self._version:
+            self._version, self._entries = snapshot.version, {}
+        missing = [s for s in segments if id(s) not in self._entries]
+        if missing:
+            observations = np.concatenate([s.segment.observations for s in missing])
+            actions = np.concatenate([s.segment.actions for s in missing])
+            rewards = snapshot.predict(observations, actions)  # (T, M, total)
+            starts = np.cumsum([0, *(len(s.segment) for s in missing)])[:-1]
+            returns = np.add.reduceat(rewards, starts, axis=2)
+            spread = np.add.reduceat(rewards.std(axis=1), starts, axis=1) / np.diff([*starts, rewards.shape[2]])
+            for i, s in enumerate(missing):
+                self._entries[id(s)] = (s, returns[:, :, i], spread[:, i])
+        entries = [self._entries[id(s)] for s in segments]
+        return np.stack([e[1] for e in entries], axis=-1), np.stack([e[2] for e in entries], axis=-1)
+
+
+def type_uncertainties(
+    joint_reward: JointReward,
+    candidates: Sequence[RecordedSegment],
+    types: Sequence[FeedbackType],
+    cache: PredictionCache | None = None,
+) -> dict[FeedbackType, float]:
+    """Each type's mean spread over its masks on the candidates' pairs, in units of the type's
+    running std (inf: no model yet)."""
+    result = dict.fromkeys(types, float("inf"))
+    predictions = (cache or PredictionCache()).get(joint_reward, candidates)
+    snapshot, scale = joint_reward.snapshot, joint_reward.scale()
+    if predictions is None or snapshot is None or scale is None:
+        return result
+    _, spread = predictions
+    for row, feedback_type in enumerate(snapshot.trained):
+        if feedback_type in result:
+            result[feedback_type] = float(spread[row].mean() / scale[row])
+    return result
+
+
+class TypeChooser:
+    """Picks the next feedback type among ``types``.
+
+    Args:
+        types: the types this run asks for.
+        strategy: how to pick.
+        mix: weights per type for ``mix`` (missing types weigh 0).
+        costs: cost per type for ``uncertainty`` (default 1).
+        seed: for the random choices.
+    """
+
+    def __init__(
+        self,
+        types: Sequence[FeedbackType],
+        strategy: TypeChoice,
+        mix: Mapping[FeedbackType, float] | None = None,
+        costs: Mapping[FeedbackType, float] | None = None,
+        seed: int = 0,
+    ) -> None:
+        if not types:
+            raise ValueError("at least one feedback type is needed")
+        self.types, self.strategy = tuple(types), TypeChoice(strategy)
+        self.costs = {t: float((costs or {}).get(t, 1.0)) for t in self.types}
+        if any(c <= 0 for c in self.costs.values()):
+            raise ValueError(f"type costs must be positive, got {self.costs}")
+        weights = np.array([float((mix or {}).get(t, 0.0 if mix else 1.0)) for t in self.types])
+        if self.strategy is TypeChoice.MIX and (weights.sum() <= 0 or (weights < 0).any()):
+            raise ValueError(f"a mix needs non-negative weights with a positive sum, got {weights.tolist()}")
+        self.weights = weights / weights.sum() if weights.sum() > 0 else np.full(len(self.types), 1 / len(self.types))
+        self._rng = np.random.default_rng(seed)
+        self._turn = 0
+
+    def choose(self, uncertainties: Mapping[FeedbackType, float] | None = None) -> FeedbackType:
+        """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy)."""
+        if self.strategy is TypeChoice.ROUND_ROBIN:
+            chosen = self.types[self._turn % len(self.types)]
+            self._turn += 1
+            return chosen
+        if self.strategy is TypeChoice.RANDOM:
+            return self.types[int(self._rng.integers(len(self.types)))]
+        if self.strategy is TypeChoice.MIX:
+            return self.types[int(self._rng.choice(len(self.types), p=self.weights))]
+        if uncertainties is None:
+            raise ValueError("the uncertainty strategy needs the types' uncertainties")
+        untrained = [t for t in self.types if not np.isfinite(uncertainties.get(t, float("inf")))]
+        if untrained:  # a type with no model yet: ask it first, in turn
+            chosen = untrained[self._turn % len(untrained)]
+            self._turn += 1
+            return chosen
+        scores = {t: uncertainties[t] / self.costs[t] for t in self.types}
+        return max(self.types, key=lambda t: scores[t])
+
+
+def select_items(
+    feedback_type: FeedbackType,
+    candidates: Sequence[RecordedSegment],
+    n: int,
+    strategy: SegmentChoice,
+    joint_reward: JointReward,
+    rng: np.random.Generator,
+    oversample: int = 10,
+    cache: PredictionCache | None = None,
+) -> list[tuple[RecordedSegment, ...]]:
+    """``n`` items for a query of ``feedback_type``: single segments or pairs (fewer if the pool is
+    short). Disagreement falls back to random while the type has no model."""
+    per_item = 2 if feedback_type in PAIR_QUERY_TYPES else 1
+    if len(candidates) < per_item:
+        return []
+    pool_size = min(len(candidates), n * per_item * (oversample if strategy is SegmentChoice.DISAGREEMENT else 1))
+    picked = [candidates[i] for i in rng.choice(len(candidates), size=pool_size, replace=False)]
+    if per_item == 1:
+        items: list[tuple[RecordedSegment, ...]] = [(s,) for s in picked]
+    else:
+        order = rng.permutation(len(picked))
+        items = [(picked[a], picked[b]) for a, b in zip(order[0::2], order[1::2], strict=False)]
+    if strategy is SegmentChoice.RANDOM or len(items) <= n:
+        return items[:n]
+    snapshot = joint_reward.snapshot
+    predictions = (cache or PredictionCache()).get(joint_reward, picked)
+    if predictions is None or snapshot is None or feedback_type not in snapshot.trained:
+        return items[:n]
+    returns = predictions[0][snapshot.trained.index(feedback_type)]  # (M, N)
+    index = {id(s): i for i, s in enumerate(picked)}
+    if per_item == 1:
+        scores = np.array([returns[:, index[id(s)]].std() for (s,) in items])
+    else:
+        first = np.array([index[id(a)] for a, _ in items])
+        second = np.array([index[id(b)] for _, b in items])
+        probability = 1.0 / (1.0 + np.exp(-(returns[:, first] - returns[:, second])))
+        scores = probability.std(axis=0)
+    return [items[i] for i in np.argsort(-scores)[:n]]
+
+
+def build_query(
+    query_id: str, env_id: str, feedback_type: FeedbackType, items: Sequence[tuple[RecordedSegment, ...]]
+) -> Query:
+    """The protocol query of ``feedback_type`` about ``items``."""
+    if feedback_type is FeedbackType.RATING:
+        return RatingQuery(query_id, env_id, segments=tuple(s.segment for (s,) in items))
+    if feedback_type is FeedbackType.COMPARISON:
+        return ComparisonQuery(query_id, env_id, pairs=tuple((a.segment, b.segment) for a, b in items))
+    if feedback_type is FeedbackType.DEMONSTRATION:
+        horizon = max(len(s.segment) for (s,) in items)
+        return DemonstrationQuery(query_id, env_id, starts=tuple(s.segment.start for (s,) in items), horizon=horizon)
+    if feedback_type is FeedbackType.CORRECTION:
+        return CorrectionQuery(query_id, env_id, segments=tuple(s.segment for (s,) in items))
+    if feedback_type is FeedbackType.DESCRIPTION:
+        return DescriptionQuery(query_id, env_id, segments=tuple(s.segment for (s,) in items))
+    return DescriptivePreferenceQuery(query_id, env_id, pairs=tuple((a.segment, b.segment) for a, b in items))
