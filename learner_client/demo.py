@@ -1,0 +1,106 @@
+"""``learner-demo``: the whole system on Walker2d-v5, end to end, in a few minutes.
+
+1. Experts: the ones in ``--expert-dir``; without any, a small PPO expert is trained first
+   (a few minutes, with a progress bar).
+2. ``oracle-server --env Walker2d-v5`` starts as its own process on a free loopback port.
+3. ``learner-client`` trains PPO against reward models learned from the six feedback types
+   it asks the oracle for (uncertainty-driven type choice, a small budget).
+4. The same PPO on the true reward, same seed and steps: the baseline.
+5. A summary of both, and a plot of their learning curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+from learner_client.config import LearnerConfig, RewardSource
+from learner_client.plots import plot_runs
+from learner_client.run import run_learner
+from oracle_server.cli import server_command
+from oracle_server.client import FeedbackClient
+from oracle_server.demo import _stop
+from oracle_server.experts import ExpertFiles
+from oracle_server.training import train_expert
+from oracle_server.transport import free_port, zenoh_config
+
+
+def wait_for_oracle(endpoint: str, env_id: str, timeout_s: float = 300.0) -> None:
+    import zenoh
+
+    deadline = time.monotonic() + timeout_s
+    with zenoh.open(zenoh_config("peer", connect=[endpoint])) as session:
+        client = FeedbackClient(session, env_id)
+        while time.monotonic() < deadline:
+            if client.answerers(timeout=2.0):
+                return
+            time.sleep(1.0)
+    raise TimeoutError(f"no oracle answered on {endpoint} within {timeout_s} s")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="learner-demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="Walker2d-v5")
+    parser.add_argument("--expert-dir", type=Path, default=Path("demo_experts"))
+    parser.add_argument("--train-steps", type=int, default=200_000, help="PPO steps of a demo expert, if needed")
+    parser.add_argument("--timesteps", type=int, default=60_000)
+    parser.add_argument("--budget", type=int, default=300, help="feedback items")
+    parser.add_argument("--run-dir", type=Path, default=Path("runs/demo"))
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    if not ExpertFiles.find(args.expert_dir, args.env).experts:
+        print(
+            f"No expert for {args.env} in {args.expert_dir}: training a small PPO expert ({args.train_steps:,} steps)."
+        )
+        train_expert(args.env, args.expert_dir, timesteps=args.train_steps, seed=0, n_checkpoints=4, progress_bar=True)
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    command = server_command(
+        args.env,
+        port=port,
+        answerer_id="demo-oracle",
+        expert_dir=args.expert_dir,
+        state_dir=args.run_dir / "oracle_state",
+    )
+    print("starting the oracle:", " ".join(command[2:]))
+    server = subprocess.Popen(command)
+    try:
+        wait_for_oracle(endpoint, args.env)
+        learned = LearnerConfig(
+            env_id=args.env,
+            total_timesteps=args.timesteps,
+            seed=args.seed,
+            budget=args.budget,
+            run_dir=args.run_dir / "learned",
+            connect=(endpoint,),
+        )
+        print(f"\nlearner: PPO on {args.env} from feedback of all six types, {args.budget} items")
+        learned_summary = run_learner(learned)
+        print("\nbaseline: the same PPO on the true reward")
+        true_summary = run_learner(replace(learned, reward=RewardSource.TRUE, run_dir=args.run_dir / "true"))
+    finally:
+        stopped = _stop(server)
+    plot = plot_runs(
+        {"learned (6 types)": learned.run_dir, "true reward": args.run_dir / "true"},
+        args.run_dir / "learning_curves.png",
+        f"{args.env}, PPO, {args.timesteps:,} steps",
+    )
+    print("\n" + learned_summary.describe())
+    print(true_summary.describe())
+    if learned_summary.final_return is not None and true_summary.final_return:
+        return_ratio = learned_summary.final_return / true_summary.final_return
+        speed_ratio = learned_summary.steps_per_s / true_summary.steps_per_s
+        print(f"\nlearned-reward return / true-reward return: {return_ratio:.2f}; steps/s ratio: {speed_ratio:.2f}")
+    print(f"plot: {plot}")
+    return 0 if stopped else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

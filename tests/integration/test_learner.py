@@ -1,0 +1,140 @@
+"""The learner end to end: ``oracle-server`` in one process, ``learner-client`` in another.
+
+Short runs on Hopper-v5 (tiny experts) with a small budget asked round robin, so every type is
+asked; then a resume of the same run directory, an export, and a run with no oracle at all.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import protocol as p
+from learner_client.records import read_export
+from tests.conftest import TEST_ENV, free_port
+from tests.integration.conftest import ServerProcess
+
+pytestmark = pytest.mark.slow
+
+SMALL_LEARNER = (
+    "--n-envs", "2",
+    "--segment-length", "20",
+    "--items-per-query", "4",
+    "--type-choice", "round_robin",
+    "--reward-hidden", "32,32",
+    "--reward-round-seconds", "2",
+    "--checkpoint-every", "2000",
+    "--no-progress",
+)  # fmt: skip
+
+
+def run_learner(run_dir: Path, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    command = [
+        sys.executable,
+        "-m",
+        "learner_client.cli",
+        "--env",
+        TEST_ENV,
+        "--run-dir",
+        str(run_dir),
+        *SMALL_LEARNER,
+        *args,
+    ]
+    result = subprocess.run(
+        command,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=run_dir.parent,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    assert result.returncode == 0, f"learner-client exited with {result.returncode}:\n{result.stdout}\n{result.stderr}"
+    return result
+
+
+def queries(run_dir: Path) -> list[dict[str, object]]:
+    with sqlite3.connect(run_dir / "feedback.sqlite") as db:
+        db.row_factory = sqlite3.Row
+        return [
+            dict(row)
+            for row in db.execute("SELECT query_id, feedback_type, status, attempts, answered_at FROM queries")
+        ]
+
+
+@pytest.fixture(scope="module")
+def first_run(oracle: ServerProcess, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run_dir = tmp_path_factory.mktemp("learner") / "run"
+    run_learner(run_dir, "--timesteps", "6000", "--budget", "96", "--connect", oracle.endpoint)
+    return run_dir
+
+
+def test_a_short_run_asks_every_type_and_learns(first_run: Path) -> None:
+    summary = json.loads((first_run / "summary.json").read_text())
+    rows = queries(first_run)
+    answered = {r["feedback_type"] for r in rows if r["status"] == "answered"}
+    assert answered == {t.value for t in p.FeedbackType}, rows
+    assert summary["asked_items"] <= 96
+    assert summary["failed_queries"] == 0
+    assert summary["reward_versions"] >= 1, summary
+    # every type that got labels has a model; corrections by tiny experts may all be "none found"
+    labelled = {t for t, n in summary["feedback"].items() if n > 0}
+    assert labelled >= {"rating", "comparison", "demonstration", "description", "descriptive_preference"}, summary
+    assert summary["wait_s"] < 1.0, summary  # the agent never waits on the network
+    assert summary["reward_correlation"], summary
+    with (first_run / "logs" / "progress.csv").open() as f:
+        header = next(csv.reader(f))
+    assert {"reward/version", "feedback/asked_items", "rollout/ep_rew_mean", "learner/wait_s"} <= set(header)
+    assert list((first_run / "logs").glob("events.out.tfevents.*")), "no TensorBoard log"
+    assert (first_run / "agent.zip").is_file()
+
+
+def test_a_resumed_run_does_not_ask_again(first_run: Path, oracle: ServerProcess) -> None:
+    before = {r["query_id"]: r for r in queries(first_run)}
+    result = run_learner(first_run, "--timesteps", "10000", "--budget", "120", "--connect", oracle.endpoint)
+    assert "resuming" in result.stdout
+    after = {r["query_id"]: r for r in queries(first_run)}
+    for query_id, row in before.items():
+        if row["status"] == "answered":  # not sent again: its record is untouched
+            assert after[query_id]["answered_at"] == row["answered_at"]
+            assert after[query_id]["attempts"] == row["attempts"]
+    summary = json.loads((first_run / "summary.json").read_text())
+    assert summary["timesteps"] >= 10_000
+    assert summary["asked_items"] <= 120
+    assert sum(summary["feedback"].values()) >= 1
+
+
+def test_export_writes_feedback_records(first_run: Path) -> None:
+    out = first_run.parent / "feedback.msgpack"
+    result = subprocess.run(
+        [sys.executable, "-m", "learner_client.cli", "export", "--run-dir", str(first_run), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    records = list(read_export(out))
+    answered = [r for r in queries(first_run) if r["status"] == "answered"]
+    assert len(records) == len(answered) > 0
+    assert all(isinstance(r, p.FeedbackRecord) and r.env_id == TEST_ENV for r in records)
+    assert {r.query.query_id for r in records} == {r["query_id"] for r in answered}
+
+
+def test_no_oracle_does_not_stall_or_crash(tmp_path: Path) -> None:
+    """Nothing answers: queries are retried with backoff and stay pending or fail; training ends."""
+    run_dir = tmp_path / "run"
+    result = run_learner(
+        run_dir, "--timesteps", "3000", "--budget", "16", "--connect", f"tcp/127.0.0.1:{free_port()}",
+        "--query-timeout", "2",
+    )  # fmt: skip
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["timesteps"] >= 3000
+    assert sum(summary["feedback"].values()) == 0
+    assert summary["reward_versions"] == 0
+    assert all(r["status"] in ("pending", "failed") for r in queries(run_dir)), result.stdout

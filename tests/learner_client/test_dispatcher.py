@@ -1,0 +1,197 @@
+"""The dispatcher over real Zenoh sessions on 127.0.0.1, against a scripted answerer.
+
+The scripted answerer speaks the protocol the way a labelling front-end would (liveliness token,
+status key, one query key per type) and answers from a script: overloaded first, a bad-request
+error, or ratings. No oracle is needed to test retries, failures and ``feedback/*`` handling.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+import protocol as p
+from learner_client.dispatcher import DispatchConfig, QueryDispatcher
+from learner_client.records import FeedbackStore, Origin, QueryStatus
+from oracle_server.transport import MSGPACK, free_port, zenoh_config
+
+ENV = "Hopper-v5"
+
+
+def segment(seed: int = 0) -> p.Segment:
+    rng = np.random.default_rng(seed)
+    start = p.SimState(p.Backend.MUJOCO, elapsed_steps=0, physics=rng.normal(size=30))
+    return p.Segment(rng.normal(size=(5, 11)), rng.normal(size=(5, 3)), start)
+
+
+def rating_query(query_id: str, n: int = 2) -> p.RatingQuery:
+    return p.RatingQuery(query_id, ENV, segments=tuple(segment(i) for i in range(n)))
+
+
+class ScriptedAnswerer:
+    """Answers rating queries with ``script(query, call_number)`` (a Reply or ErrorReply)."""
+
+    def __init__(self, session: zenoh.Session, script: Callable[[p.RatingQuery, int], object]) -> None:
+        keys = p.Keys()
+        self.calls = 0
+        self.script = script
+        status = p.AnswererStatus("scripted", ENV, (p.FeedbackType.RATING,), time.time())
+        self._entities = [
+            session.liveliness().declare_token(keys.alive(ENV, "scripted")),
+            session.declare_queryable(keys.status(ENV, "scripted"), lambda q: q.reply(q.key_expr, p.encode(status))),
+            session.declare_queryable(keys.query(ENV, p.FeedbackType.RATING, "scripted"), self._answer),
+        ]
+
+    def _answer(self, query: zenoh.Query) -> None:
+        with query:
+            self.calls += 1
+            message = p.decode(query.payload.to_bytes())  # type: ignore[union-attr]
+            assert isinstance(message, p.RatingQuery)
+            query.reply(query.key_expr, p.encode(self.script(message, self.calls)), encoding=MSGPACK)  # type: ignore[arg-type]
+
+    def close(self) -> None:
+        for entity in self._entities:
+            entity.undeclare()
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two peer sessions connected over loopback: (learner, answerer)."""
+    port = free_port()
+    with zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"])) as answerer_side:
+        with zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"])) as learner_side:
+            time.sleep(0.5)  # let the peers connect
+            yield learner_side, answerer_side
+
+
+class Answers:
+    def __init__(self) -> None:
+        self.got: list[tuple[p.Query, p.Reply]] = []
+        self.event = threading.Event()
+
+    def __call__(self, query: p.Query, reply: p.Reply) -> None:
+        self.got.append((query, reply))
+        self.event.set()
+
+
+def wait_until(condition: Callable[[], bool], timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail("condition not met in time")
+        time.sleep(0.05)
+
+
+FAST = DispatchConfig(timeout_s=5.0, max_attempts=3, backoff_s=0.1, workers=2, answerer_refresh_s=0.5)
+
+
+def test_overloaded_is_retried_then_answered(sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path) -> None:
+    learner, answerer_session = sessions
+
+    def script(query: p.RatingQuery, call: int) -> object:
+        if call == 1:
+            return p.ErrorReply(query.query_id, "scripted", p.ErrorCode.OVERLOADED, "busy")
+        return p.RatingReply(query.query_id, "scripted", ratings=(3, None))
+
+    answerer = ScriptedAnswerer(answerer_session, script)
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    answers = Answers()
+    dispatcher = QueryDispatcher(learner, ENV, store, answers, config=FAST)
+    try:
+        dispatcher.submit(rating_query("q-overload"), items=2)
+        assert answers.event.wait(15), "never answered"
+        wait_until(lambda: dispatcher.pending() == 0)
+        assert answerer.calls == 2
+        assert dispatcher.stats.retried == 1 and dispatcher.stats.answered == 1
+        assert dispatcher.stats.errors == {"overloaded": 1}
+        assert store.status_of("q-overload") is QueryStatus.ANSWERED
+        ((query, reply),) = answers.got
+        assert query.query_id == "q-overload" and isinstance(reply, p.RatingReply) and reply.ratings == (3, None)
+    finally:
+        dispatcher.close()
+        answerer.close()
+        store.close()
+
+
+def test_a_bad_request_fails_at_once_and_gives_its_budget_back(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    learner, answerer_session = sessions
+    answerer = ScriptedAnswerer(
+        answerer_session, lambda q, _: p.ErrorReply(q.query_id, "scripted", p.ErrorCode.BAD_REQUEST, "no")
+    )
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    dispatcher = QueryDispatcher(learner, ENV, store, Answers(), config=FAST)
+    try:
+        dispatcher.submit(rating_query("q-bad", n=3), items=3)
+        wait_until(lambda: store.status_of("q-bad") is QueryStatus.FAILED)
+        assert answerer.calls == 1  # not retried: the query itself is wrong
+        assert dispatcher.stats.failed == 1 and dispatcher.stats.failed_items == 3
+        wait_until(lambda: dispatcher.pending() == 0)
+    finally:
+        dispatcher.close()
+        answerer.close()
+        store.close()
+
+
+def test_no_answerer_is_retried_with_backoff_then_failed(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    learner, _ = sessions
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    dispatcher = QueryDispatcher(learner, ENV, store, Answers(), config=FAST)
+    try:
+        started = time.monotonic()
+        dispatcher.submit(rating_query("q-nobody"), items=2)
+        wait_until(lambda: store.status_of("q-nobody") is QueryStatus.FAILED, timeout=30)
+        assert time.monotonic() - started >= 0.1 + 0.2  # two backoffs before the third attempt
+        assert store.attempts("q-nobody") == 3
+        assert dispatcher.stats.failed_items == 2
+    finally:
+        dispatcher.close()
+        store.close()
+
+
+def record(query: p.Query, reply: p.Reply, env_id: str = ENV) -> bytes:
+    return p.encode(p.FeedbackRecord(env_id, query, reply, time.time(), 0.01))
+
+
+@pytest.mark.parametrize("share", [False, True])
+def test_feedback_records_recover_own_answers_and_share_others(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path, share: bool
+) -> None:
+    learner, publisher_session = sessions
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    answers = Answers()
+    dispatcher = QueryDispatcher(learner, ENV, store, answers, share=share, config=FAST)
+    publisher = publisher_session.declare_publisher(
+        p.Keys().feedback(p.FeedbackType.RATING), congestion_control=zenoh.CongestionControl.BLOCK
+    )
+    try:
+        time.sleep(0.5)  # the subscriber's declaration reaches the publisher's peer
+        own = rating_query("q-own")
+        store.add_query(own, 2, Origin.OWN)  # sent, its direct reply lost
+        publisher.put(b"\x00 not msgpack")  # ignored, nothing breaks
+        publisher.put(record(rating_query("q-other-env"), p.RatingReply("q-other-env", "o", (1, 2)), env_id="Ant-v5"))
+        publisher.put(record(own, p.RatingReply("q-own", "oracle", (4, 5))))
+        publisher.put(record(rating_query("q-theirs"), p.RatingReply("q-theirs", "oracle", (6, 7))))
+        wait_until(lambda: dispatcher.stats.recovered == 1)
+        if share:
+            wait_until(lambda: dispatcher.stats.shared == 1)
+        else:
+            time.sleep(0.5)
+        ids = [q.query_id for q, _ in answers.got]
+        assert ids == (["q-own", "q-theirs"] if share else ["q-own"])
+        assert store.status_of("q-own") is QueryStatus.ANSWERED
+        assert store.status_of("q-theirs") is (QueryStatus.ANSWERED if share else None)
+        assert store.status_of("q-other-env") is None
+    finally:
+        publisher.undeclare()
+        dispatcher.close()
+        store.close()
