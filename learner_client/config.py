@@ -35,6 +35,9 @@ class FeedbackSchedule:
         total_timesteps: the run's length.
         initial_fraction: share of the budget asked at once, before the first policy update.
         kind: how the rest is spread.
+
+    Raises:
+        ValueError: a negative budget, a run of no steps, a fraction outside [0, 1] or an unknown kind.
     """
 
     budget: int
@@ -44,7 +47,11 @@ class FeedbackSchedule:
 
     def __post_init__(self) -> None:
         if self.budget < 0 or self.total_timesteps <= 0 or not 0.0 <= self.initial_fraction <= 1.0:
-            raise ValueError(f"bad schedule: {self}")
+            raise ValueError(
+                f"a schedule needs budget >= 0, total_timesteps > 0 and initial_fraction in [0, 1], got {self}"
+            )
+        # "decreasing" == DECREASING but is not DECREASING: coerce, or a string kind would run uniform
+        object.__setattr__(self, "kind", ScheduleKind(self.kind))
 
     def target(self, step: int) -> int:
         initial = round(self.budget * self.initial_fraction)

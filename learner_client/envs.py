@@ -26,6 +26,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 from learner_client.joint_reward import JointReward
 from oracle_server.simulator import Simulator, make_simulator
 from protocol import Segment, SimState
+from protocol.limits import MAX_SEGMENT_STEPS
 
 
 @dataclass(frozen=True)
@@ -49,10 +50,16 @@ class SegmentPool:
 
     Args:
         capacity: candidates kept.
-        holdout_every: every n-th recorded segment is held out.
+        holdout_every: every n-th recorded segment is held out (0: none).
+        holdout_capacity: held-out segments kept.
     """
 
     def __init__(self, capacity: int = 2000, holdout_every: int = 10, holdout_capacity: int = 200) -> None:
+        if capacity < 1 or holdout_capacity < 1 or holdout_every < 0:
+            raise ValueError(
+                f"a pool needs capacity >= 1, holdout_capacity >= 1 and holdout_every >= 0, "
+                f"got {capacity}, {holdout_capacity} and {holdout_every}"
+            )
         self.candidates: deque[RecordedSegment] = deque(maxlen=capacity)
         self.held_out: deque[RecordedSegment] = deque(maxlen=holdout_capacity)
         self.holdout_every = holdout_every
@@ -100,6 +107,10 @@ class RecordingEnv(gym.Env[np.ndarray, Any]):
         min_length: a segment cut short by the episode's end is kept if it has this many steps
             (Hopper's early episodes last about 20 steps: without them there would be nothing to ask).
         seed: seeds resets and segment phases.
+
+    Raises:
+        ValueError: ``segment_length`` outside 1 to the protocol's ``MAX_SEGMENT_STEPS``, or
+            ``min_length`` outside 1 to ``segment_length``.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -112,6 +123,10 @@ class RecordingEnv(gym.Env[np.ndarray, Any]):
         seed: int = 0,
         min_length: int | None = None,
     ) -> None:
+        if not 1 <= segment_length <= MAX_SEGMENT_STEPS:  # a longer segment would fail in the agent's step
+            raise ValueError(f"segment_length must be 1-{MAX_SEGMENT_STEPS} steps, got {segment_length}")
+        if min_length is not None and not 1 <= min_length <= segment_length:
+            raise ValueError(f"min_length must be 1-{segment_length} (the segment length), got {min_length}")
         self.sim: Simulator = make_simulator(env_id)
         self.observation_space = self.sim.observation_space
         self.action_space = self.sim.action_space

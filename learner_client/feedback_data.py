@@ -101,6 +101,8 @@ def labelled_items(
         ValueError: the reply does not belong to the query (another type or item count), or a
             demonstration arrives without ``random_rollout`` to pair it with.
     """
+    if reply.query_id != query.query_id:  # same type and count is not enough: these would label other segments
+        raise ValueError(f"the reply answers query {reply.query_id!r}, not {query.query_id!r}")
     items = LabelledItems()
     if isinstance(query, RatingQuery) and isinstance(reply, RatingReply):
         _check_count(query.segments, reply.ratings)
@@ -176,9 +178,19 @@ class _Column:
         self.features = np.zeros((64, max_pairs, dim), dtype=np.float32)
         self.weights = np.zeros((64, max_pairs), dtype=np.float32)
 
+    def check(self, pairs: PairSet) -> None:
+        """Raise ``ValueError`` unless ``pairs`` fits a row (checked before any row is written)."""
+        n = len(pairs.weights)
+        if pairs.features.shape != (n, self.dim) or pairs.weights.shape != (n,):
+            raise ValueError(
+                f"a set needs features (P, {self.dim}) and weights (P,), got {pairs.features.shape} and "
+                f"{pairs.weights.shape}"
+            )
+        if n > self.max_pairs:
+            raise ValueError(f"a set of {n} pairs is longer than the {self.max_pairs} stored")
+
     def append(self, pairs: PairSet) -> None:
-        if len(pairs.weights) > self.max_pairs:
-            raise ValueError(f"a set of {len(pairs.weights)} pairs is longer than the {self.max_pairs} stored")
+        self.check(pairs)
         if self.size == len(self.features):
             self.features = np.concatenate([self.features, np.zeros_like(self.features)])
             self.weights = np.concatenate([self.weights, np.zeros_like(self.weights)])
@@ -211,24 +223,37 @@ class TypeDataset:
         return len(self._targets)
 
     def add(self, items: LabelledItems) -> int:
-        """Append ``items`` (those of the other shape are an error); return how many were added."""
+        """Append ``items``, all or none; return how many were added.
+
+        Raises:
+            ValueError: items of the other shape, or a set that does not fit (wrong feature length,
+                more than ``max_pairs`` pairs). Nothing is added then: a half-appended pairwise item
+                would shift every later first set against its second set and target.
+        """
         with self._lock:
-            self.unlabelled += items.unlabelled
             if self.pairwise:
                 if items.regression:
                     raise ValueError(f"{self.feedback_type.value} takes pairwise items")
                 assert self._second is not None
+                for first, second, _ in items.pairwise:
+                    self._first.check(first)
+                    self._second.check(second)
                 for first, second, target in items.pairwise:
                     self._first.append(first)
                     self._second.append(second)
                     self._targets.append(target)
-                return len(items.pairwise)
-            if items.pairwise:
-                raise ValueError(f"{self.feedback_type.value} takes regression items")
-            for pairs, target in items.regression:
-                self._first.append(pairs)
-                self._targets.append(target)
-            return len(items.regression)
+                added = len(items.pairwise)
+            else:
+                if items.pairwise:
+                    raise ValueError(f"{self.feedback_type.value} takes regression items")
+                for pairs, _ in items.regression:
+                    self._first.check(pairs)
+                for pairs, target in items.regression:
+                    self._first.append(pairs)
+                    self._targets.append(target)
+                added = len(items.regression)
+            self.unlabelled += items.unlabelled
+            return added
 
     def arrays(self) -> dict[str, np.ndarray]:
         """A consistent view of the data: ``x1`` ``(N, P, d)``, ``w1`` ``(N, P)``, ``y`` ``(N,)``,

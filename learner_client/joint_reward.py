@@ -64,7 +64,7 @@ class JointReward:
         combination: average the standardised types, or weight them by inverse uncertainty.
     """
 
-    def __init__(self, combination: Combination = Combination.MEAN) -> None:
+    def __init__(self, combination: Combination | str = Combination.MEAN) -> None:
         self.combination = Combination(combination)
         self._snapshot: RewardSnapshot | None = None
         self._stats: RunningMeanStd | None = None
@@ -93,9 +93,19 @@ class JointReward:
 
     def publish_with_stats(self, snapshot: RewardSnapshot, mean: np.ndarray, var: np.ndarray, count: float) -> None:
         """Swap in ``snapshot`` with its standardisation started from given statistics (computed
-        where the model was trained)."""
+        where the model was trained).
+
+        Raises:
+            ValueError: ``mean`` or ``var`` is not one value per trained type (it would broadcast).
+        """
         stats = RunningMeanStd(shape=(len(snapshot.trained),))
-        stats.mean, stats.var, stats.count = np.array(mean, np.float64), np.array(var, np.float64), float(count)
+        mean, var = np.array(mean, np.float64), np.array(var, np.float64)
+        if mean.shape != stats.mean.shape or var.shape != stats.var.shape:
+            raise ValueError(
+                f"statistics for {len(snapshot.trained)} trained types need shape {stats.mean.shape}, "
+                f"got mean {mean.shape} and var {var.shape}"
+            )
+        stats.mean, stats.var, stats.count = mean, var, float(count)
         with self._lock:
             self._snapshot, self._stats = snapshot, stats
 
@@ -135,11 +145,11 @@ class JointReward:
         return combine(z, variance, self.combination)
 
 
-def combine(z: np.ndarray, variance: np.ndarray, combination: Combination) -> np.ndarray:
+def combine(z: np.ndarray, variance: np.ndarray, combination: Combination | str) -> np.ndarray:
     """Joint reward ``(B,)`` from standardised predictions and variances ``(T, B)`` (zeros for T = 0)."""
     if len(z) == 0:
         return np.zeros(z.shape[1], dtype=np.float32)
-    if combination is Combination.MEAN:
+    if Combination(combination) is Combination.MEAN:  # "mean" == MEAN but is not MEAN: coerce, never fall through
         return z.mean(axis=0).astype(np.float32)
     weights = 1.0 / np.maximum(variance, VARIANCE_FLOOR)
     return ((weights * z).sum(axis=0) / weights.sum(axis=0)).astype(np.float32)

@@ -162,9 +162,9 @@ class FeedbackStore:
 
     def pending(self) -> list[Query]:
         """Own queries sent but never answered, oldest first (to re-send on resume)."""
-        with self._lock:
+        with self._lock:  # rowid (insertion order) breaks ties of the clock, here and below
             rows = self._db.execute(
-                "SELECT query FROM queries WHERE status = ? AND origin = ? ORDER BY created_at",
+                "SELECT query FROM queries WHERE status = ? AND origin = ? ORDER BY created_at, rowid",
                 (QueryStatus.PENDING, Origin.OWN),
             ).fetchall()
         return [_decode_query(row[0]) for row in rows]
@@ -173,7 +173,7 @@ class FeedbackStore:
         """Every answered query, in the order the answers arrived."""
         with self._lock:
             rows = self._db.execute(
-                "SELECT query, reply, origin FROM queries WHERE status = ? ORDER BY answered_at",
+                "SELECT query, reply, origin FROM queries WHERE status = ? ORDER BY answered_at, rowid",
                 (QueryStatus.ANSWERED,),
             ).fetchall()
         for query, reply, origin in rows:
@@ -194,7 +194,7 @@ class FeedbackStore:
         n = 0
         with self._lock:
             rows = self._db.execute(
-                "SELECT query, reply, answered_at, latency_s FROM queries WHERE status = ? ORDER BY answered_at",
+                "SELECT query, reply, answered_at, latency_s FROM queries WHERE status = ? ORDER BY answered_at, rowid",
                 (QueryStatus.ANSWERED,),
             ).fetchall()
         with path.open("wb") as out:

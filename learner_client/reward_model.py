@@ -5,7 +5,7 @@ every mask is one batched matmul per layer (the VecEnv wrapper does it at every 
 slice of the weights receives gradients only from that type's loss.
 
 Masksembles (Durasov et al., 2021), as in the paper: 4 fixed binary masks over each hidden layer's
-units, scale 1.8 (each mask keeps about 1/1.8 of the units, masks overlap at random). In training,
+units, scale 1.8 (each mask keeps about 58 % of the units, masks overlap at random). In training,
 each example goes through one mask (the batch is split across masks); in prediction, every pair goes
 through all masks, and their spread is the model's uncertainty. It costs one network where a deep
 ensemble of 4 would cost four.

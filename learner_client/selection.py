@@ -20,7 +20,7 @@ from enum import StrEnum
 import numpy as np
 
 from learner_client.envs import RecordedSegment
-from learner_client.joint_reward import JointReward
+from learner_client.joint_reward import JointReward, RewardSnapshot
 from protocol import (
     ComparisonQuery,
     CorrectionQuery,
@@ -89,15 +89,30 @@ def type_uncertainties(
     """Each type's mean spread over its masks on the candidates' pairs, in units of the type's
     running std (inf: no model yet)."""
     result = dict.fromkeys(types, float("inf"))
-    predictions = (cache or PredictionCache()).get(joint_reward, candidates)
-    snapshot, scale = joint_reward.snapshot, joint_reward.scale()
-    if predictions is None or snapshot is None or scale is None:
+    scored = _score_with_one_model(joint_reward, candidates, cache or PredictionCache())
+    if scored is None:
         return result
-    _, spread = predictions
+    snapshot, scale, (_, spread) = scored
     for row, feedback_type in enumerate(snapshot.trained):
         if feedback_type in result:
             result[feedback_type] = float(spread[row].mean() / scale[row])
     return result
+
+
+def _score_with_one_model(
+    joint_reward: JointReward, segments: Sequence[RecordedSegment], cache: PredictionCache, tries: int = 3
+) -> tuple[RewardSnapshot, np.ndarray, tuple[np.ndarray, np.ndarray]] | None:
+    """The current snapshot, its types' running std and ``cache.get``'s predictions, all of one model
+    (None before any model). The agent's thread may publish another model meanwhile, with other types
+    in other rows: then everything is read again."""
+    for _ in range(tries):
+        snapshot, scale = joint_reward.snapshot, joint_reward.scale()
+        predictions = cache.get(joint_reward, segments)
+        if joint_reward.snapshot is snapshot:
+            if snapshot is None or scale is None or predictions is None:
+                return None
+            return snapshot, scale, predictions
+    return None  # a new model at every try: the next planning round will see a settled one
 
 
 class TypeChooser:
@@ -109,6 +124,10 @@ class TypeChooser:
         mix: weights per type for ``mix`` (missing types weigh 0).
         costs: cost per type for ``uncertainty`` (default 1).
         seed: for the random choices.
+
+    Raises:
+        ValueError: no types or a repeated one, a cost that is not positive and finite, or (``mix``)
+            weights that are negative, not finite, all zero or for types not in ``types``.
     """
 
     def __init__(
@@ -121,13 +140,18 @@ class TypeChooser:
     ) -> None:
         if not types:
             raise ValueError("at least one feedback type is needed")
-        self.types, self.strategy = tuple(types), TypeChoice(strategy)
+        self.types, self.strategy = tuple(FeedbackType(t) for t in types), TypeChoice(strategy)
+        if len(set(self.types)) != len(self.types):
+            raise ValueError(f"each feedback type once, got {[t.value for t in self.types]}")
         self.costs = {t: float((costs or {}).get(t, 1.0)) for t in self.types}
-        if any(c <= 0 for c in self.costs.values()):
-            raise ValueError(f"type costs must be positive, got {self.costs}")
+        if not all(np.isfinite(c) and c > 0 for c in self.costs.values()):  # NaN passes "c <= 0" unnoticed
+            raise ValueError(f"type costs must be positive and finite, got {self.costs}")
         weights = np.array([float((mix or {}).get(t, 0.0 if mix else 1.0)) for t in self.types])
-        if self.strategy is TypeChoice.MIX and (weights.sum() <= 0 or (weights < 0).any()):
-            raise ValueError(f"a mix needs non-negative weights with a positive sum, got {weights.tolist()}")
+        if self.strategy is TypeChoice.MIX:
+            if mix and not set(mix) <= set(self.types):  # the weight of a type never asked would vanish silently
+                raise ValueError(f"the mix weighs types this run does not ask for: {sorted(set(mix) - set(types))}")
+            if not (np.isfinite(weights).all() and (weights >= 0).all() and weights.sum() > 0):
+                raise ValueError(f"a mix needs finite, non-negative weights, not all zero, got {weights.tolist()}")
         self.weights = weights / weights.sum() if weights.sum() > 0 else np.full(len(self.types), 1 / len(self.types))
         self._rng = np.random.default_rng(seed)
         self._turn = 0
@@ -165,6 +189,8 @@ def select_items(
 ) -> list[tuple[RecordedSegment, ...]]:
     """``n`` items for a query of ``feedback_type``: single segments or pairs (fewer if the pool is
     short). Disagreement falls back to random while the type has no model."""
+    # Plain strings equal the enum members but are not them: the "is" tests below would misroute them.
+    feedback_type, strategy = FeedbackType(feedback_type), SegmentChoice(strategy)
     per_item = 2 if feedback_type in PAIR_QUERY_TYPES else 1
     if len(candidates) < per_item:
         return []
@@ -177,18 +203,19 @@ def select_items(
         items = [(picked[a], picked[b]) for a, b in zip(order[0::2], order[1::2], strict=False)]
     if strategy is SegmentChoice.RANDOM or len(items) <= n:
         return items[:n]
-    snapshot = joint_reward.snapshot
-    predictions = (cache or PredictionCache()).get(joint_reward, picked)
-    if predictions is None or snapshot is None or feedback_type not in snapshot.trained:
+    scored = _score_with_one_model(joint_reward, picked, cache or PredictionCache())
+    if scored is None or feedback_type not in scored[0].trained:
         return items[:n]
-    returns = predictions[0][snapshot.trained.index(feedback_type)]  # (M, N)
+    snapshot, _, (all_returns, _) = scored
+    returns = all_returns[snapshot.trained.index(feedback_type)]  # (M, N)
     index = {id(s): i for i, s in enumerate(picked)}
     if per_item == 1:
         scores = np.array([returns[:, index[id(s)]].std() for (s,) in items])
     else:
         first = np.array([index[id(a)] for a, _ in items])
         second = np.array([index[id(b)] for _, b in items])
-        probability = 1.0 / (1.0 + np.exp(-(returns[:, first] - returns[:, second])))
+        # the logistic function as tanh: 1 / (1 + exp(-x)) overflows (and warns) once returns differ by ~710
+        probability = 0.5 + 0.5 * np.tanh(0.5 * (returns[:, first] - returns[:, second]))
         scores = probability.std(axis=0)
     return [items[i] for i in np.argsort(-scores)[:n]]
 
@@ -197,6 +224,7 @@ def build_query(
     query_id: str, env_id: str, feedback_type: FeedbackType, items: Sequence[tuple[RecordedSegment, ...]]
 ) -> Query:
     """The protocol query of ``feedback_type`` about ``items``."""
+    feedback_type = FeedbackType(feedback_type)  # "rating" is not FeedbackType.RATING
     if feedback_type is FeedbackType.RATING:
         return RatingQuery(query_id, env_id, segments=tuple(s.segment for (s,) in items))
     if feedback_type is FeedbackType.COMPARISON:

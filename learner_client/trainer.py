@@ -185,10 +185,10 @@ class RewardTrainer:
             if val_loss is not None:
                 stats.validation_loss[feedback_type] = val_loss
             trained.append(feedback_type)
-        self.version += 1
-        if not trained:
-            stats.seconds = time.monotonic() - started
+        if not trained:  # nothing published: the version stays that of the latest snapshot
+            stats.version, stats.seconds = self.version, time.monotonic() - started
             return stats
+        self.version += 1
         stacked = TypedRewardNet([self.models[t] for t in trained]).eval()
         snapshot = RewardSnapshot(self.version, stacked, copy.deepcopy(self.encoder), tuple(trained))
         reference_obs, reference_actions = self.reference()

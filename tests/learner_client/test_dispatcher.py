@@ -64,10 +64,12 @@ class ScriptedAnswerer:
 def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
     """Two peer sessions connected over loopback: (learner, answerer)."""
     port = free_port()
-    with zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"])) as answerer_side:
-        with zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"])) as learner_side:
-            time.sleep(0.5)  # let the peers connect
-            yield learner_side, answerer_side
+    with (
+        zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"])) as answerer_side,
+        zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"])) as learner_side,
+    ):
+        time.sleep(0.5)  # let the peers connect
+        yield learner_side, answerer_side
 
 
 class Answers:

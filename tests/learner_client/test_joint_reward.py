@@ -1,0 +1,214 @@
+"""The joint reward: per-type running standardisation, publication, and the two combinations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from learner_client.joint_reward import VARIANCE_FLOOR, Combination, JointReward, RewardSnapshot, combine
+from learner_client.reward_model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
+from protocol import FeedbackType
+
+OBS_DIM, ACT_DIM = 5, 2
+TYPES = (FeedbackType.RATING, FeedbackType.COMPARISON)
+
+
+def _snapshot(version: int = 1, types: tuple[FeedbackType, ...] = TYPES) -> RewardSnapshot:
+    """Types on very different scales: type i's output is multiplied by 10^i and shifted by 5i."""
+    encoder = FeatureEncoder((OBS_DIM,), ACT_DIM, None)
+    models = []
+    for i in range(len(types)):
+        model = MaskedMLP(encoder.dim, RewardNetConfig(hidden=(16, 16), seed=i))
+        last: torch.nn.Linear = model.layers[-1]  # type: ignore[assignment]
+        with torch.no_grad():
+            last.weight.mul_(10.0**i)
+            last.bias.add_(5.0 * i)
+        models.append(model)
+    return RewardSnapshot(version, TypedRewardNet(models).eval(), encoder, types)
+
+
+def _pairs(n: int, seed: int, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.normal(shift, 1.0, size=(n, OBS_DIM)), rng.uniform(-1, 1, size=(n, ACT_DIM)).astype(np.float32)
+
+
+def _stats_of(joint: JointReward) -> tuple[np.ndarray, np.ndarray, float]:
+    stats = joint.stats()
+    assert stats is not None
+    return stats.mean.copy(), stats.var.copy(), float(stats.count)
+
+
+# --- before any model ------------------------------------------------------------------------
+
+
+def test_zeros_before_any_model() -> None:
+    joint = JointReward(Combination.INVERSE_VARIANCE)
+    obs, act = _pairs(6, 0)
+    reward = joint(obs, act)
+    assert reward.shape == (6,) and reward.dtype == np.float32 and not reward.any()
+    z, variance = joint.standardised(obs, act)
+    assert z.shape == variance.shape == (0, 6)
+    assert joint.version == 0 and joint.snapshot is None and joint.stats() is None and joint.scale() is None
+
+
+# --- standardisation -------------------------------------------------------------------------
+
+
+def test_publish_starts_each_types_statistics_from_its_reference_predictions() -> None:
+    joint = JointReward()
+    snapshot = _snapshot(version=3)
+    reference = _pairs(500, 1)
+    joint.publish(snapshot, *reference)
+    assert joint.version == 3 and joint.snapshot is snapshot
+    per_type = snapshot.predict(*reference).mean(axis=1)  # (T, B): the mean over masks
+    mean, var, count = _stats_of(joint)
+    assert np.allclose(mean, per_type.mean(axis=1), rtol=1e-5, atol=1e-6)
+    assert np.allclose(var, per_type.var(axis=1), rtol=1e-3, atol=1e-6)  # SB3 starts at count 1e-4 of N(0, 1)
+    assert count == pytest.approx(500, abs=1e-3)
+    assert var[1] > 50 * var[0], "the second type is on a much larger scale (the test's premise)"
+    scale = joint.scale()
+    assert scale is not None and np.allclose(scale, np.sqrt(var + 1e-8))
+    # on the reference itself, every type is standardised to mean 0 and std 1, whatever its scale
+    z, variance = joint.standardised(*reference, update=False)
+    assert z.shape == variance.shape == (2, 500)
+    assert np.allclose(z.mean(axis=1), 0.0, atol=1e-4) and np.allclose(z.std(axis=1), 1.0, atol=1e-3)
+    # the variance over masks is in the same standardised units
+    raw = snapshot.predict(*reference)
+    assert np.allclose(variance, raw.var(axis=1) / (var[:, None] + 1e-8), rtol=1e-4)
+
+
+def test_publish_without_reference_pairs_starts_at_zero_mean_unit_variance() -> None:
+    joint = JointReward()
+    joint.publish(_snapshot(), np.zeros((0, OBS_DIM)), np.zeros((0, ACT_DIM)))
+    mean, var, _ = _stats_of(joint)
+    assert np.array_equal(mean, [0.0, 0.0]) and np.array_equal(var, [1.0, 1.0])
+
+
+def test_scoring_folds_the_batch_into_the_running_statistics() -> None:
+    joint = JointReward()
+    snapshot = _snapshot()
+    reference, batch = _pairs(300, 2), _pairs(200, 3, shift=2.0)
+    joint.publish(snapshot, *reference)
+    z, _ = joint.standardised(*batch)  # update=True by default: the VecEnv wrapper's path
+    both = np.concatenate([snapshot.predict(*reference), snapshot.predict(*batch)], axis=2).mean(axis=1)
+    mean, var, count = _stats_of(joint)
+    assert count == pytest.approx(500, abs=1e-3)
+    assert np.allclose(mean, both.mean(axis=1), rtol=1e-5, atol=1e-6)
+    assert np.allclose(var, both.var(axis=1), rtol=1e-3, atol=1e-6)
+    # the batch is standardised with the statistics that already include it
+    expected = (snapshot.predict(*batch).mean(axis=1) - mean[:, None]) / np.sqrt(var + 1e-8)[:, None]
+    assert np.allclose(z, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_update_false_does_not_move_the_statistics() -> None:
+    joint = JointReward(Combination.INVERSE_VARIANCE)
+    joint.publish(_snapshot(), *_pairs(100, 4))
+    before = _stats_of(joint)
+    batch = _pairs(64, 5, shift=3.0)
+    first = joint(*batch, update=False)
+    z, _ = joint.standardised(*batch, update=False)
+    after = _stats_of(joint)
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1]) and before[2] == after[2]
+    assert np.array_equal(joint(*batch, update=False), first), "the same pairs score the same"
+    assert joint.lock_wait_s == 0.0, "evaluation does not count as the scoring path's wait"
+    joint(*batch)  # the default path does move them
+    assert _stats_of(joint)[2] == pytest.approx(before[2] + 64)
+    assert not np.allclose(_stats_of(joint)[0], before[0])
+    assert z.shape == (2, 64)
+
+
+def test_publish_with_stats_uses_the_given_statistics() -> None:
+    joint = JointReward()
+    snapshot = _snapshot(version=7)
+    mean, var = np.array([0.5, 20.0]), np.array([4.0, 900.0])
+    joint.publish_with_stats(snapshot, mean, var, 1234.0)
+    mean[:] = 0.0  # copied in: the caller's arrays are not the running statistics
+    stats_mean, stats_var, count = _stats_of(joint)
+    assert np.array_equal(stats_mean, [0.5, 20.0]) and np.array_equal(stats_var, [4.0, 900.0]) and count == 1234.0
+    obs, act = _pairs(10, 6)
+    z, variance = joint.standardised(obs, act, update=False)
+    raw = snapshot.predict(obs, act)
+    scale = np.sqrt(np.array([4.0, 900.0]) + 1e-8)[:, None]
+    assert np.allclose(z, (raw.mean(axis=1) - np.array([[0.5], [20.0]])) / scale, rtol=1e-5, atol=1e-6)
+    assert np.allclose(variance, raw.var(axis=1) / scale**2, rtol=1e-5)
+    assert joint.version == 7
+
+
+def test_publish_with_stats_rejects_statistics_of_another_number_of_types() -> None:
+    joint = JointReward()
+    with pytest.raises(ValueError, match="2 trained types"):
+        joint.publish_with_stats(_snapshot(), np.zeros(3), np.ones(3), 10.0)
+    with pytest.raises(ValueError, match="2 trained types"):
+        joint.publish_with_stats(_snapshot(), np.zeros(2), np.ones(()), 10.0)
+    assert joint.snapshot is None, "a rejected publication changes nothing"
+
+
+def test_a_new_publication_replaces_model_and_statistics() -> None:
+    joint = JointReward()
+    joint.publish(_snapshot(version=1), *_pairs(50, 7))
+    joint(*_pairs(50, 8))
+    second = _snapshot(version=2, types=(FeedbackType.DESCRIPTION,))
+    joint.publish(second, *_pairs(50, 9))
+    mean, _, count = _stats_of(joint)
+    assert joint.version == 2 and mean.shape == (1,) and count == pytest.approx(50, abs=1e-3)
+    assert joint.standardised(*_pairs(4, 10))[0].shape == (1, 4)
+
+
+# --- combining types -------------------------------------------------------------------------
+
+
+def test_mean_combination_averages_the_types() -> None:
+    z = np.array([[1.0, -2.0, 0.5], [3.0, 2.0, -0.5]])
+    variance = np.array([[0.01, 5.0, 1.0], [1.0, 1.0, 1.0]])
+    joint = combine(z, variance, Combination.MEAN)
+    assert joint.dtype == np.float32 and np.allclose(joint, [2.0, 0.0, 0.0])
+
+
+def test_inverse_variance_weights_each_type_by_one_over_its_variance() -> None:
+    z = np.array([[1.0, 1.0, 2.0], [-1.0, -1.0, 4.0]])
+    variance = np.array([[0.01, 1.0, 0.5], [1.0, 1.0, 0.25]])
+    joint = combine(z, variance, Combination.INVERSE_VARIANCE)
+    # weights 100 : 1, then 1 : 1, then 2 : 4
+    assert np.allclose(joint, [(100 * 1.0 - 1.0) / 101, 0.0, (2 * 2.0 + 4 * 4.0) / 6], rtol=1e-6)
+    assert joint[0] > 0.97, "the much more certain type takes nearly all the weight"
+
+
+def test_inverse_variance_floors_tiny_variances() -> None:
+    z = np.array([[1.0, 1.0], [-1.0, -1.0]])
+    variance = np.array([[0.0, 0.0], [1e-9, 1.0]])
+    joint = combine(z, variance, Combination.INVERSE_VARIANCE)
+    weight = 1.0 / VARIANCE_FLOOR
+    # both below the floor: equal weights; zero variance does not take all the weight
+    assert np.allclose(joint, [0.0, (weight - 1.0) / (weight + 1.0)], rtol=1e-6)
+    assert np.isfinite(joint).all()
+
+
+def test_equal_variances_make_inverse_variance_the_mean() -> None:
+    rng = np.random.default_rng(0)
+    z, variance = rng.normal(size=(3, 20)), np.full((3, 20), 0.7)
+    assert np.allclose(combine(z, variance, "inverse_variance"), combine(z, variance, "mean"), atol=1e-6)
+
+
+def test_combination_names_select_the_same_rule_as_the_members() -> None:
+    z = np.array([[1.0], [-1.0]])
+    variance = np.array([[0.01], [1.0]])
+    assert combine(z, variance, "mean")[0] == pytest.approx(0.0)
+    assert combine(z, variance, "inverse_variance")[0] == pytest.approx(99 / 101)
+    with pytest.raises(ValueError):
+        combine(z, variance, "median")
+
+
+def test_no_types_combine_to_zeros() -> None:
+    for combination in Combination:
+        assert np.array_equal(combine(np.zeros((0, 4)), np.zeros((0, 4)), combination), np.zeros(4))
+
+
+def test_joint_reward_is_the_combination_of_its_standardised_types() -> None:
+    obs, act = _pairs(40, 11)
+    for combination in Combination:
+        joint = JointReward(combination)
+        joint.publish(_snapshot(), *_pairs(200, 12))
+        z, variance = joint.standardised(obs, act, update=False)
+        assert np.allclose(joint(obs, act, update=False), combine(z, variance, combination))
+    assert JointReward("inverse_variance").combination is Combination.INVERSE_VARIANCE

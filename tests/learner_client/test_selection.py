@@ -1,0 +1,450 @@
+"""What to ask next: the feedback type, the segments, and the query built from them.
+
+The reward models here are set by hand (``linear_snapshot``): mask ``m`` of a type scores a pair as
+exactly ``weights[m] @ [s, a]``, so every uncertainty and disagreement has a value known in advance.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import Counter
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import pytest
+import torch
+
+from learner_client.envs import RecordedSegment
+from learner_client.joint_reward import JointReward, RewardSnapshot
+from learner_client.reward_model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
+from learner_client.selection import (
+    PredictionCache,
+    SegmentChoice,
+    TypeChoice,
+    TypeChooser,
+    build_query,
+    select_items,
+    type_uncertainties,
+)
+from protocol import (
+    Backend,
+    ComparisonQuery,
+    CorrectionQuery,
+    DemonstrationQuery,
+    DescriptionQuery,
+    DescriptivePreferenceQuery,
+    FeedbackType,
+    RatingQuery,
+    Segment,
+    SimState,
+    decode,
+    encode,
+)
+
+R, C, D, K, S, P = (
+    FeedbackType.RATING,
+    FeedbackType.COMPARISON,
+    FeedbackType.DEMONSTRATION,
+    FeedbackType.CORRECTION,
+    FeedbackType.DESCRIPTION,
+    FeedbackType.DESCRIPTIVE_PREFERENCE,
+)
+OBS_DIM, ACT_DIM = 3, 2
+
+
+# --- hand-set reward models ----------------------------------------------------------------------
+
+
+def linear_model(weights: np.ndarray) -> MaskedMLP:
+    """A real Masksembles model whose mask ``m`` scores a feature vector ``x`` as exactly
+    ``weights[m] @ x`` (``weights``: ``(n_masks, input_dim)``)."""
+    n_masks, dim = weights.shape
+    model = MaskedMLP(dim, RewardNetConfig(hidden=(2 * n_masks,), n_masks=n_masks, scale=1.0))
+    signs = np.tile([1.0, -1.0], n_masks)
+    hidden, out = model.layers
+    with torch.no_grad():
+        # Units 2m and 2m + 1 are relu(w_m x) and relu(-w_m x): the output, their difference, is w_m x.
+        hidden.weight.copy_(torch.from_numpy(np.repeat(weights, 2, axis=0) * signs[:, None]))  # type: ignore[operator]
+        hidden.bias.zero_()  # type: ignore[operator]
+        out.weight.copy_(torch.from_numpy(signs)[None])  # type: ignore[operator]
+        out.bias.zero_()  # type: ignore[operator]
+        masks = np.repeat(np.eye(n_masks), 2, axis=1)[:, None, :]  # mask m keeps its own two units
+        model.get_buffer("mask0").copy_(torch.from_numpy(masks))
+    return model
+
+
+def linear_snapshot(
+    weights: Mapping[FeedbackType, Sequence[Sequence[float]] | np.ndarray],
+    obs_dim: int = OBS_DIM,
+    action_dim: int = ACT_DIM,
+    version: int = 1,
+) -> RewardSnapshot:
+    """A snapshot of hand-set types (see ``linear_model``) over raw features (mean 0, std 1)."""
+    encoder = FeatureEncoder((obs_dim,), action_dim, None)
+    net = TypedRewardNet([linear_model(np.asarray(w, dtype=np.float64)) for w in weights.values()]).eval()
+    return RewardSnapshot(version, net, encoder, tuple(weights))
+
+
+def exact_joint_reward(snapshot: RewardSnapshot) -> JointReward:
+    """A joint reward over ``snapshot`` standardised by mean 0 and variance 1, with so much weight
+    that scoring barely moves them: it returns the models' own outputs (to float32 precision)."""
+    joint_reward = JointReward()
+    n = len(snapshot.trained)
+    joint_reward.publish_with_stats(snapshot, np.zeros(n), np.ones(n), count=1e15)
+    return joint_reward
+
+
+def on_feature(
+    coefficients: Sequence[float] | np.ndarray, feature: int = 0, dim: int = OBS_DIM + ACT_DIM
+) -> np.ndarray:
+    """Weights under which mask ``m`` scores ``coefficients[m] * x[feature]``."""
+    weights = np.zeros((len(coefficients), dim))
+    weights[:, feature] = coefficients
+    return weights
+
+
+def recorded(observations: np.ndarray, actions: np.ndarray | None = None, step: int = 0) -> RecordedSegment:
+    """A recorded segment of given observations ``(T, OBS_DIM)`` (zero actions by default)."""
+    observations = np.asarray(observations, dtype=np.float64)
+    if actions is None:
+        actions = np.zeros((len(observations), ACT_DIM))
+    start = SimState(Backend.MUJOCO, elapsed_steps=step, physics=np.zeros(4))
+    return RecordedSegment(Segment(observations, actions, start), np.zeros(len(observations)), step)
+
+
+def constant(values: Sequence[float], length: int = 5) -> list[RecordedSegment]:
+    """One segment per value, whose first observation feature is that value at every step."""
+    segments = []
+    for i, value in enumerate(values):
+        observations = np.zeros((length, OBS_DIM))
+        observations[:, 0] = value
+        observations[:, 1] = i  # makes each segment distinct elsewhere too
+        segments.append(recorded(observations, step=i))
+    return segments
+
+
+def test_the_hand_set_models_score_exactly_their_linear_rewards() -> None:
+    rng = np.random.default_rng(0)
+    weights = {R: rng.normal(size=(4, 5)), C: rng.normal(size=(4, 5))}
+    snapshot = linear_snapshot(weights)
+    observations, actions = rng.normal(size=(50, 3)), rng.normal(size=(50, 2))
+    rewards = snapshot.predict(observations, actions)
+    assert rewards.shape == (2, 4, 50)
+    features = np.concatenate([observations, actions], axis=1)
+    for t, w in enumerate(weights.values()):
+        np.testing.assert_allclose(rewards[t], w @ features.T, rtol=1e-5, atol=1e-5)
+
+
+# --- the feedback type ---------------------------------------------------------------------------
+
+
+def test_round_robin_goes_through_the_types_in_order() -> None:
+    chooser = TypeChooser((R, C, D), TypeChoice.ROUND_ROBIN)
+    assert [chooser.choose() for _ in range(7)] == [R, C, D, R, C, D, R]
+
+
+def test_random_covers_every_type_and_follows_its_seed() -> None:
+    types = tuple(FeedbackType)
+    chooser = TypeChooser(types, TypeChoice.RANDOM, seed=3)
+    draws = [chooser.choose() for _ in range(300)]
+    assert set(draws) == set(types)
+    assert max(Counter(draws).values()) < 100  # about 50 each
+    again = TypeChooser(types, TypeChoice.RANDOM, seed=3)
+    assert [again.choose() for _ in range(300)] == draws
+    other = TypeChooser(types, TypeChoice.RANDOM, seed=4)
+    assert [other.choose() for _ in range(300)] != draws
+
+
+def test_mix_follows_its_weights() -> None:
+    chooser = TypeChooser((R, C, D), TypeChoice.MIX, mix={R: 3.0, C: 1.0}, seed=0)  # D is missing: weight 0
+    counts = Counter(chooser.choose() for _ in range(4000))
+    assert counts[D] == 0
+    assert abs(counts[R] / 4000 - 0.75) < 0.03  # binomial sd 0.007
+    assert abs(counts[C] / 4000 - 0.25) < 0.03
+
+
+def test_mix_without_weights_is_uniform() -> None:
+    chooser = TypeChooser((R, C), TypeChoice.MIX, seed=0)
+    counts = Counter(chooser.choose() for _ in range(2000))
+    assert abs(counts[R] / 2000 - 0.5) < 0.04
+
+
+@pytest.mark.parametrize(
+    "mix",
+    [
+        {R: -1.0, C: 2.0},
+        {R: 0.0, C: 0.0},
+        {R: float("nan"), C: 1.0},
+        {R: float("inf"), C: 1.0},
+        {R: 1.0, D: 1.0},  # D is not asked in this run
+    ],
+)
+def test_mix_rejects_bad_weights(mix: dict[FeedbackType, float]) -> None:
+    with pytest.raises(ValueError, match="mix"):
+        TypeChooser((R, C), TypeChoice.MIX, mix=mix)
+
+
+@pytest.mark.parametrize("cost", [0.0, -1.0, float("nan"), float("inf")])
+def test_costs_must_be_positive_and_finite(cost: float) -> None:
+    with pytest.raises(ValueError, match="costs"):
+        TypeChooser((R, C), TypeChoice.UNCERTAINTY, costs={C: cost})
+
+
+@pytest.mark.parametrize("types", [(), (R, C, R)])
+def test_types_must_be_given_once_each(types: tuple[FeedbackType, ...]) -> None:
+    with pytest.raises(ValueError):
+        TypeChooser(types, TypeChoice.ROUND_ROBIN)
+
+
+def test_uncertainty_asks_untrained_types_first_then_the_most_uncertain_per_cost() -> None:
+    chooser = TypeChooser((R, C, D), TypeChoice.UNCERTAINTY)
+    with pytest.raises(ValueError, match="uncertainties"):
+        chooser.choose(None)
+    # C is trained, R has no model yet (inf) and D none either (missing): they go first, in turn.
+    untrained_first = [chooser.choose({R: float("inf"), C: 5.0}) for _ in range(4)]
+    assert set(untrained_first) == {R, D} and untrained_first[0] != untrained_first[1]
+    assert chooser.choose({R: 1.0, C: 3.0, D: 2.0}) is C
+    assert chooser.choose({R: 1.0, C: 3.0, D: 2.0}) is C  # argmax, not in turn
+    costly = TypeChooser((R, C, D), TypeChoice.UNCERTAINTY, costs={C: 4.0, D: 1.5})
+    assert costly.choose({R: 1.0, C: 3.0, D: 2.0}) is D  # scores 1, 0.75, 1.33
+
+
+# --- uncertainty of a type -----------------------------------------------------------------------
+
+
+def test_type_uncertainties_are_inf_without_a_model() -> None:
+    assert type_uncertainties(JointReward(), constant([1.0, 2.0]), (R, C)) == {R: float("inf"), C: float("inf")}
+    snapshot = linear_snapshot({R: on_feature([1, 2, 0, 1])})
+    joint_reward = exact_joint_reward(snapshot)
+    uncertainties = type_uncertainties(joint_reward, constant([1.0, 2.0]), (R, C))
+    assert np.isfinite(uncertainties[R]) and uncertainties[C] == float("inf")  # C has no model yet
+    assert type_uncertainties(joint_reward, [], (R,)) == {R: float("inf")}
+
+
+def test_type_uncertainty_is_the_mean_spread_over_masks_in_units_of_the_type_std() -> None:
+    coefficients = np.array([1.0, 2.0, 0.0, 1.0])
+    snapshot = linear_snapshot({R: on_feature(coefficients)})
+    joint_reward = JointReward()
+    joint_reward.publish_with_stats(snapshot, mean=np.array([0.3]), var=np.array([4.0]), count=100.0)
+    rng = np.random.default_rng(1)
+    candidates = [recorded(rng.normal(size=(length, OBS_DIM))) for length in (5, 8, 3)]
+    # per step, the spread over masks of c_m * x0 is std(c) |x0|; mean over steps, then over segments
+    per_segment = [coefficients.std() * np.abs(s.segment.observations[:, 0]).mean() for s in candidates]
+    expected = np.mean(per_segment) / np.sqrt(4.0 + 1e-8)
+    assert type_uncertainties(joint_reward, candidates, (R,))[R] == pytest.approx(expected, rel=1e-5)
+
+
+def test_type_uncertainty_is_comparable_across_output_scales() -> None:
+    """A type whose masks disagree more, relative to what it predicts, is the more uncertain, even when
+    another type's raw outputs (and so its raw spread) are a thousand times larger."""
+    confident_but_large = 1000.0 * np.array([1.0, 1.1, 0.9, 1.0])  # relative spread 0.07
+    unsure_but_small = np.array([1.0, 2.0, 0.0, 1.0])  # relative spread 0.7
+    snapshot = linear_snapshot({R: on_feature(confident_but_large), C: on_feature(unsure_but_small)})
+    rng = np.random.default_rng(2)
+    reference = rng.normal(size=(500, OBS_DIM))
+    joint_reward = JointReward()
+    joint_reward.publish(snapshot, reference, np.zeros((500, ACT_DIM)))  # each type's own running std
+    candidates = [recorded(rng.normal(size=(10, OBS_DIM))) for _ in range(20)]
+
+    raw_spread = PredictionCache().get(joint_reward, candidates)
+    assert raw_spread is not None and raw_spread[1][0].mean() > 50 * raw_spread[1][1].mean()
+    uncertainties = type_uncertainties(joint_reward, candidates, (R, C))
+    assert uncertainties[C] > uncertainties[R]
+    relative_spread = [c.std() / c.mean() for c in (unsure_but_small, confident_but_large)]
+    ratio = relative_spread[0] / relative_spread[1]
+    assert uncertainties[C] / uncertainties[R] == pytest.approx(ratio, rel=1e-2)
+
+
+# --- the segments --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("strategy", [SegmentChoice.DISAGREEMENT, "disagreement"])
+def test_disagreement_picks_the_segments_whose_predicted_returns_disagree_most(strategy: SegmentChoice) -> None:
+    values = [0.3, -2.0, 0.1, 1.5, -0.2, 0.9, 0.0, 2.5, -0.7, 0.4, 1.1, -1.2]
+    candidates = constant(values)
+    joint_reward = exact_joint_reward(linear_snapshot({R: on_feature([1, 2, 0, 1]), C: on_feature([9, 9, 9, 9])}))
+    # Under R (not C, whose masks agree everywhere) the predicted returns spread as std(c) * |5 x0|:
+    # the largest |x0| disagree most.
+    items = select_items(R, candidates, 3, strategy, joint_reward, np.random.default_rng(0), oversample=10)
+    assert [item[0].segment.observations[0, 0] for item in items] == [2.5, -2.0, 1.5]
+
+
+@pytest.mark.parametrize("feedback_type", [C, P])
+def test_disagreement_over_pairs_picks_the_pair_whose_preference_is_uncertain(feedback_type: FeedbackType) -> None:
+    candidates = constant([0.0, 0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.0])  # one segment the masks judge differently
+    loud = candidates[3]
+    joint_reward = exact_joint_reward(linear_snapshot({feedback_type: on_feature([1, 2, 0, 1])}))
+    for seed in range(10):  # four random pairs each time: random choice would miss the loud one 3 times in 4
+        rng = np.random.default_rng(seed)
+        (pair,) = select_items(feedback_type, candidates, 1, SegmentChoice.DISAGREEMENT, joint_reward, rng)
+        assert any(s is loud for s in pair)
+    random_picks = [
+        select_items(feedback_type, candidates, 1, SegmentChoice.RANDOM, joint_reward, np.random.default_rng(s))[0]
+        for s in range(10)
+    ]
+    assert any(all(s is not loud for s in pair) for pair in random_picks)
+
+
+def test_pair_disagreement_takes_returns_far_apart_in_its_stride() -> None:
+    """Preference probabilities of returns thousands apart saturate; they must not overflow (and warn)."""
+    candidates = constant([0.0, 400.0, -400.0, 0.0, 900.0, -900.0])
+    joint_reward = exact_joint_reward(linear_snapshot({C: on_feature([1, 2, 0, 1])}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        items = select_items(C, candidates, 2, SegmentChoice.DISAGREEMENT, joint_reward, np.random.default_rng(0))
+    assert len(items) == 2
+
+
+def test_disagreement_falls_back_to_random_without_the_types_model() -> None:
+    candidates = constant([float(v) for v in range(12)])
+    trained_other = exact_joint_reward(linear_snapshot({C: on_feature([1, 2, 0, 1])}))
+    for joint_reward in (JointReward(), trained_other):  # no model at all; none for ratings
+        picks = [
+            select_items(R, candidates, 3, SegmentChoice.DISAGREEMENT, joint_reward, np.random.default_rng(seed))
+            for seed in range(20)
+        ]
+        assert all(len(items) == 3 and len({id(s) for (s,) in items}) == 3 for items in picks)
+        assert len({id(s) for items in picks for (s,) in items}) == 12  # all of them come up, not a fixed top 3
+
+
+@pytest.mark.parametrize("feedback_type", list(FeedbackType))
+@pytest.mark.parametrize("strategy", list(SegmentChoice))
+def test_pair_types_get_pairs_and_the_others_single_segments(
+    feedback_type: FeedbackType, strategy: SegmentChoice
+) -> None:
+    candidates = constant([float(v) for v in range(30)])
+    joint_reward = exact_joint_reward(linear_snapshot({t: on_feature([1, 2, 0, 1]) for t in FeedbackType}))
+    items = select_items(feedback_type, candidates, 4, strategy, joint_reward, np.random.default_rng(0))
+    assert len(items) == 4
+    per_item = 2 if feedback_type in (C, P) else 1
+    assert all(len(item) == per_item for item in items)
+    chosen = [id(s) for item in items for s in item]
+    assert len(set(chosen)) == len(chosen)  # no segment twice, not even within a pair
+    assert set(chosen) <= {id(s) for s in candidates}
+
+
+def test_a_short_pool_gives_fewer_items() -> None:
+    joint_reward = JointReward()
+    rng = np.random.default_rng(0)
+    assert select_items(C, constant([1.0]), 2, SegmentChoice.RANDOM, joint_reward, rng) == []
+    assert select_items(R, [], 2, SegmentChoice.DISAGREEMENT, joint_reward, rng) == []
+    assert len(select_items(C, constant([1.0, 2, 3, 4, 5]), 4, SegmentChoice.DISAGREEMENT, joint_reward, rng)) == 2
+    assert len(select_items(R, constant([1.0, 2]), 4, SegmentChoice.RANDOM, joint_reward, rng)) == 2
+
+
+# --- the query -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("feedback_type", [*FeedbackType, "rating"])
+def test_build_query_gives_a_valid_query_of_each_type(feedback_type: FeedbackType) -> None:
+    segments = constant([0.5, -0.5, 1.0, 2.0], length=10)
+    pairs = feedback_type in (C, P)
+    items: list[tuple[RecordedSegment, ...]] = (
+        [(segments[0], segments[1]), (segments[2], segments[3])] if pairs else [(s,) for s in segments]
+    )
+    query = build_query("q-1", "Hopper-v5", feedback_type, items)
+    assert query.feedback_type is FeedbackType(feedback_type)
+    assert query.query_id == "q-1" and query.env_id == "Hopper-v5"
+    assert encode(decode(encode(query))) == encode(query)  # valid on the wire too
+    if isinstance(query, ComparisonQuery | DescriptivePreferenceQuery):
+        assert [(a, b) for a, b in query.pairs] == [(x.segment, y.segment) for x, y in items]
+    elif isinstance(query, DemonstrationQuery):
+        assert query.starts == tuple(s.segment.start for (s,) in items)
+        assert query.horizon == 10  # the segment length: a demonstration is compared with segments
+    else:
+        assert isinstance(query, RatingQuery | CorrectionQuery | DescriptionQuery)
+        assert query.segments == tuple(s.segment for (s,) in items)
+
+
+def test_a_demonstration_is_as_long_as_the_longest_segment() -> None:
+    short, full = recorded(np.zeros((7, OBS_DIM))), recorded(np.ones((50, OBS_DIM)))
+    query = build_query("q", "Hopper-v5", D, [(short,), (full,)])
+    assert isinstance(query, DemonstrationQuery) and query.horizon == 50
+
+
+# --- the prediction cache ------------------------------------------------------------------------
+
+
+def test_prediction_cache_returns_each_segments_returns_and_spread() -> None:
+    rng = np.random.default_rng(5)
+    snapshot = linear_snapshot({R: rng.normal(size=(4, 5)), C: rng.normal(size=(4, 5))})
+    joint_reward = exact_joint_reward(snapshot)
+    segments = [recorded(rng.normal(size=(n, OBS_DIM)), rng.normal(size=(n, ACT_DIM))) for n in (4, 9, 1)]
+    cache = PredictionCache()
+    assert cache.get(JointReward(), segments) is None and cache.get(joint_reward, []) is None
+    result = cache.get(joint_reward, segments)
+    assert result is not None
+    returns, spread = result
+    assert returns.shape == (2, 4, 3) and spread.shape == (2, 3)
+    for i, s in enumerate(segments):
+        rewards = snapshot.predict(s.segment.observations, s.segment.actions)  # (T, M, steps)
+        np.testing.assert_allclose(returns[:, :, i], rewards.sum(axis=2), rtol=1e-5)
+        np.testing.assert_allclose(spread[:, i], rewards.std(axis=1).mean(axis=1), rtol=1e-5)
+
+
+def test_prediction_cache_scores_once_per_model_version() -> None:
+    rng = np.random.default_rng(6)
+    snapshot = linear_snapshot({R: on_feature([1, 2, 0, 1])})
+    joint_reward = exact_joint_reward(snapshot)
+    first, second = recorded(rng.normal(size=(5, OBS_DIM))), recorded(rng.normal(size=(6, OBS_DIM)))
+    cache = PredictionCache()
+    before = cache.get(joint_reward, [first])
+    assert before is not None
+    snapshot.net.get_buffer("w1").mul_(3.0)  # the same version, changed behind the cache's back
+    cached = cache.get(joint_reward, [second, first])
+    assert cached is not None
+    np.testing.assert_array_equal(cached[0][..., 1], before[0][..., 0])  # ``first`` is not scored again
+    scored_now = snapshot.predict(second.segment.observations, second.segment.actions).sum(axis=2)
+    np.testing.assert_allclose(cached[0][..., 0], scored_now, rtol=1e-5)  # a new segment is scored by today's net
+
+    joint_reward.publish_with_stats(
+        RewardSnapshot(2, snapshot.net, snapshot.encoder, snapshot.trained), np.zeros(1), np.ones(1), 1.0
+    )
+    fresh = cache.get(joint_reward, [first])
+    assert fresh is not None
+    np.testing.assert_allclose(fresh[0][..., 0], 3.0 * before[0][..., 0], rtol=1e-5)  # a new version: scored anew
+
+
+class PublishesMidway(PredictionCache):
+    """A real cache, during whose scoring (``when``: before or after) the agent's thread publishes
+    another model, as it may at any time: the planner scores in a thread of its own."""
+
+    def __init__(self, then: RewardSnapshot, when: str) -> None:
+        super().__init__()
+        self.then: RewardSnapshot | None = then
+        self.when = when
+
+    def get(
+        self, joint_reward: JointReward, segments: Sequence[RecordedSegment]
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        if self.when == "before":
+            self._publish(joint_reward)
+        result = super().get(joint_reward, segments)
+        self._publish(joint_reward)
+        return result
+
+    def _publish(self, joint_reward: JointReward) -> None:
+        if self.then is not None:
+            n = len(self.then.trained)
+            joint_reward.publish_with_stats(self.then, np.zeros(n), np.ones(n), count=1e15)
+            self.then = None
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_model_published_during_scoring_is_not_mixed_with_the_one_before(when: str) -> None:
+    """The old model knew R; the new one knows C (masks agreeing) then R: rows of one must not be read
+    as the types of the other."""
+    old = linear_snapshot({R: on_feature([1, 2, 0, 1])}, version=1)
+    new = linear_snapshot({C: on_feature([1, 1, 1, 1]), R: on_feature([1, 3, 0, 1])}, version=2)
+    values = [0.5, -1.0, 0.3, 2.0, 0.1, -0.4]
+    candidates = constant(values)
+    cache = PublishesMidway(new, when)
+    uncertainties = type_uncertainties(exact_joint_reward(old), candidates, (R, C), cache)
+    assert uncertainties[C] == pytest.approx(0.0, abs=1e-6)  # the new model's C, not the old model's R
+    assert uncertainties[R] == pytest.approx(np.std([1, 3, 0, 1]) * np.mean(np.abs(values)), rel=1e-4)
+
+    for seed in range(5):  # under C's row every score is 0: the pick would be the pool's first, at random
+        cache = PublishesMidway(new, when)
+        rng = np.random.default_rng(seed)
+        (item,) = select_items(R, candidates, 1, SegmentChoice.DISAGREEMENT, exact_joint_reward(old), rng, cache=cache)
+        assert item[0].segment.observations[0, 0] == 2.0

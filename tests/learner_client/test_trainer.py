@@ -1,0 +1,314 @@
+"""The reward trainer: it learns a known reward from ratings and comparisons, trains each type
+with its own optimiser, keeps the best validation weights, and survives malformed replies."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from learner_client.feedback_data import PairSet
+from learner_client.joint_reward import Combination, JointReward
+from learner_client.losses import regression_loss, set_values
+from learner_client.reward_model import FeatureEncoder, RewardNetConfig
+from learner_client.trainer import RewardTrainer, TrainerConfig
+from protocol import (
+    Backend,
+    ComparisonQuery,
+    ComparisonReply,
+    DemonstrationQuery,
+    DemonstrationReply,
+    DescriptionQuery,
+    DescriptionReply,
+    FeedbackType,
+    Preference,
+    Query,
+    RatingQuery,
+    RatingReply,
+    Reply,
+    Segment,
+    SimState,
+)
+
+ENV = "Hopper-v5"
+OBS_DIM, ACT_DIM, STEPS = 11, 3, 10
+NET = RewardNetConfig(hidden=(32, 32))
+TRUE_WEIGHTS = np.random.default_rng(42).normal(size=OBS_DIM)
+START = SimState(Backend.MUJOCO, 3, physics=np.zeros(OBS_DIM + 2))
+
+
+def true_reward(observations: np.ndarray) -> np.ndarray:
+    """The reward the answers follow: linear in the observation, blind to the action."""
+    return observations @ TRUE_WEIGHTS
+
+
+def synthetic_segments(n: int, seed: int, steps: int = STEPS, obs_dim: int = OBS_DIM) -> list[Segment]:
+    """Hopper-sized segments whose observations wander around a per-segment centre, so returns differ."""
+    rng = np.random.default_rng(seed)
+    segments = []
+    for _ in range(n):
+        centre = rng.normal(size=obs_dim)
+        observations = centre + 0.5 * rng.normal(size=(steps, obs_dim))
+        actions = rng.uniform(-1, 1, size=(steps, ACT_DIM)).astype(np.float32)
+        segments.append(Segment(observations, actions, START))
+    return segments
+
+
+def rating_of(segment: Segment) -> int:
+    """1-10 from the mean true reward (equal-width bins over about +-2.5 std of segment means)."""
+    spread = 2.5 * np.linalg.norm(TRUE_WEIGHTS)
+    mean = float(true_reward(segment.observations).mean())
+    return int(np.clip(1 + np.floor(10 * (mean + spread) / (2 * spread)), 1, 10))
+
+
+def preference_of(first: Segment, second: Segment) -> Preference:
+    difference = true_reward(first.observations).sum() - true_reward(second.observations).sum()
+    if abs(difference) < 0.5:
+        return Preference.EQUAL
+    return Preference.FIRST if difference > 0 else Preference.SECOND
+
+
+def answered_ratings(segments: list[Segment], prefix: str) -> list[tuple[Query, Reply]]:
+    answered: list[tuple[Query, Reply]] = []
+    for i in range(0, len(segments), 8):
+        chunk = tuple(segments[i : i + 8])
+        query_id = f"{prefix}-{i}"
+        answered.append(
+            (RatingQuery(query_id, ENV, chunk), RatingReply(query_id, "a1", tuple(rating_of(s) for s in chunk)))
+        )
+    return answered
+
+
+def answered_comparisons(segments: list[Segment], prefix: str) -> list[tuple[Query, Reply]]:
+    pairs = list(zip(segments[0::2], segments[1::2], strict=True))
+    answered: list[tuple[Query, Reply]] = []
+    for i in range(0, len(pairs), 8):
+        chunk = tuple(pairs[i : i + 8])
+        query_id = f"{prefix}-{i}"
+        preferences = tuple(preference_of(a, b) for a, b in chunk)
+        answered.append((ComparisonQuery(query_id, ENV, chunk), ComparisonReply(query_id, "a1", preferences)))
+    return answered
+
+
+def reference_pairs(segments: list[Segment]) -> tuple[np.ndarray, np.ndarray]:
+    return np.concatenate([s.observations for s in segments]), np.concatenate([s.actions for s in segments])
+
+
+def make_trainer(
+    types: tuple[FeedbackType, ...], joint_reward: JointReward | None = None, **config: Any
+) -> RewardTrainer:
+    reference = reference_pairs(synthetic_segments(20, seed=100))
+    return RewardTrainer(
+        types,
+        FeatureEncoder((OBS_DIM,), ACT_DIM, None),
+        NET,
+        joint_reward if joint_reward is not None else JointReward(),
+        max_pairs=STEPS,
+        reference=lambda: reference,
+        random_rollout=None,
+        config=TrainerConfig(**config),
+    )
+
+
+def parameters_of(trainer: RewardTrainer, feedback_type: FeedbackType) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in trainer.models[feedback_type].state_dict().items()}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    """As the trainer's own thread runs (it sets one): these tiny matmuls only contend with more."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# --- learning a known reward -----------------------------------------------------------------
+
+
+def test_ratings_and_comparisons_teach_a_reward_that_correlates_with_the_true_one() -> None:
+    joint = JointReward(Combination.INVERSE_VARIANCE)
+    trainer = make_trainer((FeedbackType.RATING, FeedbackType.COMPARISON), joint, round_seconds=2.0)
+    answered = answered_ratings(synthetic_segments(160, seed=1), "r") + answered_comparisons(
+        synthetic_segments(320, seed=2), "c"
+    )
+    for query, reply in answered:
+        trainer.add(query, reply)
+    assert trainer.counts() == {FeedbackType.RATING: 160, FeedbackType.COMPARISON: 160}
+    assert trainer.rejected == 0 and trainer.has_new_data()
+    for _ in range(6):  # warm-started rounds of 50 epochs per type: about 0.3 s each on one core
+        stats = trainer.train_round()
+    assert not trainer.has_new_data() and trainer.version == 6 and len(trainer.rounds) == 6
+    assert set(stats.validation_loss) == {FeedbackType.RATING, FeedbackType.COMPARISON}
+    snapshot = joint.snapshot
+    assert snapshot is not None and snapshot.version == 6
+    assert snapshot.trained == (FeedbackType.RATING, FeedbackType.COMPARISON)
+    # held-out pairs, never asked about
+    observations, actions = reference_pairs(synthetic_segments(60, seed=3))
+    truth = true_reward(observations)
+    per_type = snapshot.predict(observations, actions).mean(axis=1)
+    for row, feedback_type in enumerate(snapshot.trained):
+        correlation = np.corrcoef(per_type[row], truth)[0, 1]
+        assert correlation > 0.8, f"{feedback_type.value}: {correlation:.3f}"
+    assert np.corrcoef(joint(observations, actions, update=False), truth)[0, 1] > 0.8
+
+
+# --- one optimiser per type ------------------------------------------------------------------
+
+
+def test_each_type_has_its_own_optimiser_over_its_own_weights() -> None:
+    trainer = make_trainer((FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.DESCRIPTION))
+    owners: dict[int, FeedbackType] = {}
+    for feedback_type, optimizer in trainer.optimizers.items():
+        optimised = {id(p) for group in optimizer.param_groups for p in group["params"]}
+        assert optimised == {id(p) for p in trainer.models[feedback_type].parameters()}
+        for parameter_id in optimised:
+            assert owners.setdefault(parameter_id, feedback_type) is feedback_type
+    assert len({id(o) for o in trainer.optimizers.values()}) == 3
+
+
+def test_training_one_type_leaves_the_other_types_weights_unchanged() -> None:
+    trainer = make_trainer((FeedbackType.RATING, FeedbackType.COMPARISON), round_seconds=0.5, max_epochs=5)
+    rating, comparison = FeedbackType.RATING, FeedbackType.COMPARISON
+    rating_before, comparison_before = parameters_of(trainer, rating), parameters_of(trainer, comparison)
+    for query, reply in answered_comparisons(synthetic_segments(40, seed=4), "c"):
+        trainer.add(query, reply)
+    trainer.train_round()
+    rating_after, comparison_after = parameters_of(trainer, rating), parameters_of(trainer, comparison)
+    assert all(torch.equal(rating_before[k], rating_after[k]) for k in rating_before)
+    assert not all(torch.equal(comparison_before[k], comparison_after[k]) for k in comparison_before)
+    assert trainer.optimizers[FeedbackType.RATING].state == {}, "the untrained type's optimiser never stepped"
+    assert trainer.joint_reward.snapshot is not None
+    assert trainer.joint_reward.snapshot.trained == (FeedbackType.COMPARISON,)
+    # once ratings arrive both are trained, and the published stack follows the run's type order
+    for query, reply in answered_ratings(synthetic_segments(16, seed=5), "r"):
+        trainer.add(query, reply)
+    trainer.train_round()
+    assert trainer.joint_reward.snapshot.trained == (FeedbackType.RATING, FeedbackType.COMPARISON)
+    assert trainer.joint_reward.version == trainer.version == 2
+
+
+# --- early stopping --------------------------------------------------------------------------
+
+
+def _validation_loss(trainer: RewardTrainer, feedback_type: FeedbackType) -> float:
+    """The held-out items' loss (every 5th item; through every mask, averaged), computed here."""
+    arrays = trainer.datasets[feedback_type].arrays()
+    held_out = np.arange(len(arrays["y"])) % trainer.config.validation_every == trainer.config.validation_every - 1
+    model = trainer.models[feedback_type]
+    x = (torch.from_numpy(arrays["x1"][held_out]) - torch.from_numpy(trainer.encoder.mean)) / torch.from_numpy(
+        trainer.encoder.std
+    )
+    weights = torch.from_numpy(arrays["w1"][held_out])
+    with torch.no_grad():
+        rewards = model(x.reshape(1, -1, x.shape[-1]).expand(model.n_masks, -1, -1))
+        values = set_values(rewards.reshape(model.n_masks, *weights.shape), weights).mean(dim=0)
+        return float(regression_loss(values, torch.from_numpy(arrays["y"][held_out])))
+
+
+def test_early_stopping_restores_the_best_validation_weights() -> None:
+    """Ratings that are noise: the held-out loss soon rises, training stops, the best weights stay."""
+    trainer = make_trainer(
+        (FeedbackType.RATING,), learning_rate=1e-2, weight_decay=0.0, patience=3, max_epochs=300, round_seconds=60.0
+    )
+    rng = np.random.default_rng(6)
+    segments = synthetic_segments(40, seed=6)
+    for i in range(0, 40, 8):
+        ratings = tuple(int(r) for r in rng.integers(1, 11, size=8))
+        trainer.add(RatingQuery(f"n-{i}", ENV, tuple(segments[i : i + 8])), RatingReply(f"n-{i}", "a1", ratings))
+    stats = trainer.train_round()
+    rating = FeedbackType.RATING
+    assert stats.epochs[rating] < 300, "the held-out loss never rose: no early stop to test"
+    best = stats.validation_loss[rating]
+    assert _validation_loss(trainer, rating) == pytest.approx(best, rel=1e-5, abs=1e-7)
+    # the weights were restored to an earlier epoch: the published snapshot scores with them too
+    snapshot = trainer.joint_reward.snapshot
+    assert snapshot is not None
+    observations, actions = reference_pairs(segments[:2])
+    features = torch.from_numpy(trainer.encoder(observations, actions))
+    with torch.no_grad():
+        own = trainer.models[rating](features.expand(NET.n_masks, -1, -1)).numpy()
+    assert np.allclose(snapshot.predict(observations, actions)[0], own, atol=1e-5)
+
+
+def test_few_items_train_without_a_holdout() -> None:
+    trainer = make_trainer((FeedbackType.RATING,), max_epochs=4, round_seconds=5.0)
+    for query, reply in answered_ratings(synthetic_segments(8, seed=7), "r"):  # < 2 x validation_every items
+        trainer.add(query, reply)
+    stats = trainer.train_round()
+    assert stats.epochs[FeedbackType.RATING] == 4 and FeedbackType.RATING not in stats.validation_loss
+    assert np.isfinite(stats.train_loss[FeedbackType.RATING])
+
+
+# --- what is published, and when ------------------------------------------------------------
+
+
+def test_a_round_without_data_publishes_nothing() -> None:
+    trainer = make_trainer((FeedbackType.RATING,))
+    assert not trainer.has_new_data()
+    stats = trainer.train_round()
+    assert stats.epochs == {} and stats.version == trainer.version == 0 and trainer.rounds == []
+    assert trainer.joint_reward.snapshot is None and trainer.joint_reward.version == 0
+
+
+def test_publication_starts_the_standardisation_on_the_reference_pairs() -> None:
+    published: list[int] = []
+    trainer = make_trainer((FeedbackType.RATING,), max_epochs=3)
+    trainer.after_publish.append(lambda: published.append(trainer.joint_reward.version))
+    for query, reply in answered_ratings(synthetic_segments(16, seed=8), "r"):
+        trainer.add(query, reply)
+    trainer.train_round()
+    assert published == [1]
+    observations, actions = trainer.reference()
+    z, _ = trainer.joint_reward.standardised(observations, actions, update=False)
+    assert abs(z.mean()) < 1e-3 and z.std() == pytest.approx(1.0, abs=1e-3)
+    # the encoder was fitted on the data and frozen into the snapshot
+    assert trainer.joint_reward.snapshot is not None
+    assert np.array_equal(trainer.joint_reward.snapshot.encoder.mean, trainer.encoder.mean)
+    assert trainer.joint_reward.snapshot.encoder is not trainer.encoder
+    assert not np.allclose(trainer.encoder.std, 1.0)
+
+
+# --- malformed replies -----------------------------------------------------------------------
+
+
+def test_malformed_replies_are_counted_and_leave_the_datasets_unchanged() -> None:
+    trainer = make_trainer((FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.DEMONSTRATION))
+    good = synthetic_segments(4, seed=9)
+    too_long = synthetic_segments(1, seed=10, steps=STEPS + 5)[0]
+    wrong_obs = synthetic_segments(1, seed=11, obs_dim=OBS_DIM - 4)[0]
+    malformed: list[tuple[Query, Reply]] = [
+        (RatingQuery("m-1", ENV, (good[0], good[1])), RatingReply("m-1", "a1", (5,))),  # too few items
+        (RatingQuery("m-2", ENV, (good[0],)), ComparisonReply("m-2", "a1", (Preference.FIRST,))),  # another type
+        (RatingQuery("m-3", ENV, (good[0],)), RatingReply("m-4", "a1", (5,))),  # another query
+        (RatingQuery("m-5", ENV, (good[0], wrong_obs)), RatingReply("m-5", "a1", (3, 4))),  # observations of 7
+        (
+            ComparisonQuery("m-6", ENV, ((good[0], good[1]), (good[2], too_long))),  # longer than max_pairs
+            ComparisonReply("m-6", "a1", (Preference.FIRST, Preference.SECOND)),
+        ),
+        (  # no random rollout to compare a demonstration with
+            DemonstrationQuery("m-7", ENV, (START,), horizon=STEPS),
+            DemonstrationReply("m-7", "a1", (good[3],)),
+        ),
+    ]
+    for query, reply in malformed:
+        assert trainer.add(query, reply) == 0
+    trainer.inbox.put(malformed[0])
+    assert trainer.ingest() == 0
+    assert trainer.rejected == len(malformed) + 1
+    assert all(n == 0 for n in trainer.counts().values()) and not trainer.has_new_data()
+    assert all(d.unlabelled == 0 for d in trainer.datasets.values())
+    # a type this run does not learn is ignored, not rejected
+    assert trainer.add(DescriptionQuery("m-8", ENV, (good[0],)), DescriptionReply("m-8", "a1", (None,))) == 0
+    assert trainer.rejected == len(malformed) + 1
+    # good replies still go in, aligned, and train
+    query = ComparisonQuery("g-1", ENV, ((good[0], good[1]), (good[2], good[3])))
+    trainer.inbox.put((query, ComparisonReply("g-1", "a1", (Preference.SECOND, None))))
+    assert trainer.ingest() == 1
+    arrays = trainer.datasets[FeedbackType.COMPARISON].arrays()
+    expected = PairSet(trainer.encoder.raw(good[1].observations, good[1].actions), np.ones(STEPS))
+    assert np.array_equal(arrays["x2"][0], expected.features) and np.array_equal(arrays["y"], [0.0])
+    assert trainer.train_round().epochs[FeedbackType.COMPARISON] >= 1
