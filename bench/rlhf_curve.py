@@ -1,7 +1,9 @@
 """Learning curves on Hopper-v5 with PPO: the true reward, each single feedback type, and the mix.
 
 Every configuration runs with the same seeds and steps, one ``learner-client`` process at a time,
-against one ``oracle-server`` (the Hopper experts of ``--expert-dir``):
+each against a fresh ``oracle-server`` (the Hopper experts of ``--expert-dir``; its rating window
+and clusters move with what it is asked, so a shared one would make runs depend on their order;
+only the calibration set, which depends on the experts alone, is reused from a cache):
 
 - ``true``: PPO on the environment's reward (also the speed baseline);
 - one run per feedback type, the whole budget on that type;
@@ -33,24 +35,55 @@ from oracle_server.demo import _stop
 from oracle_server.transport import free_port
 from protocol import FeedbackType
 
-CONFIGS: dict[str, list[str]] = {
+CONFIGS: dict[str, list[str]] = {  # true and mix first, one after the other: their speed is compared
     "true": ["--reward", "true"],
-    **{t.value: ["--types", t.value] for t in FeedbackType},
     "mix": ["--types", "all", "--type-choice", "uncertainty"],
+    **{t.value: ["--types", t.value] for t in FeedbackType},
 }
 
 
-def run_config(name: str, seed: int, args: argparse.Namespace, endpoint: str, runs_dir: Path) -> dict[str, object]:
-    run_dir = runs_dir / f"{name}_seed{seed}"
-    if args.fresh and run_dir.exists():
-        shutil.rmtree(run_dir)
+def start_oracle(args: argparse.Namespace, run_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """A fresh oracle for one run, with the calibration copied from the bench's cache."""
+    port = free_port()
+    state_dir = run_dir / "oracle_state"
+    cached = args.runs_dir / "calibration_cache" / args.env / "calibration.npz"
+    if cached.is_file():
+        (state_dir / args.env).mkdir(parents=True, exist_ok=True)
+        shutil.copy(cached, state_dir / args.env / "calibration.npz")
+    command = server_command(
+        args.env, port=port, answerer_id="bench-oracle", expert_dir=args.expert_dir, state_dir=state_dir
+    )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / "oracle.log").open("wb") as out:
+        server = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    try:
+        wait_for_oracle(endpoint, args.env)
+    except BaseException:
+        server.kill()
+        raise
+    if not cached.is_file():
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(state_dir / args.env / "calibration.npz", cached)
+    return server, endpoint
+
+
+def run_config(name: str, seed: int, args: argparse.Namespace) -> dict[str, object]:
+    run_dir = args.runs_dir / f"{name}_seed{seed}"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # a finished run would "resume" with nothing left to do
+    server, endpoint = start_oracle(args, run_dir) if name != "true" else (None, "")
     command = [
         sys.executable, "-m", "learner_client.cli", "--env", args.env, "--timesteps", str(args.timesteps),
-        "--seed", str(seed), "--budget", str(args.budget), "--run-dir", str(run_dir), "--connect", endpoint,
-        "--no-progress", *CONFIGS[name],
+        "--seed", str(seed), "--budget", str(args.budget), "--run-dir", str(run_dir), "--no-progress",
+        *(["--connect", endpoint] if endpoint else []), *CONFIGS[name],
     ]  # fmt: skip
     started = time.perf_counter()
-    result = subprocess.run(command, capture_output=True, text=True)
+    try:
+        result = subprocess.run(command, capture_output=True, text=True, timeout=args.run_timeout)
+    finally:
+        if server is not None:
+            _stop(server)
     if result.returncode != 0:
         print(result.stdout[-3000:], result.stderr[-3000:], file=sys.stderr)
         raise RuntimeError(f"{name} seed {seed} exited with {result.returncode}")
@@ -72,6 +105,8 @@ def report(results: dict[str, list[dict[str, object]]], runs_dir: Path, args: ar
     rows = ["| config | final return (mean ± std over seeds) | / true | steps/s | reward r (step) | items asked |",
             "|---|---|---|---|---|---|"]  # fmt: skip
     returns = {name: [final_return(runs_dir / f"{name}_seed{s}") for s in args.seeds] for name in results}
+    if "true" not in returns:
+        return "(no true-reward run to compare with)"
     true_mean = float(np.mean(returns["true"]))
     for name, summaries in results.items():
         r = np.array(returns[name])
@@ -114,40 +149,26 @@ def main() -> int:
     parser.add_argument("--configs", type=lambda s: s.split(","), default=list(CONFIGS))
     parser.add_argument("--out", type=Path, default=Path("bench/results/rlhf_curve"))
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/rlhf_curve"))
-    parser.add_argument("--fresh", action="store_true", help="delete earlier runs of the same configs first")
+    parser.add_argument("--run-timeout", type=float, default=3600.0, help="seconds one run may take")
     args = parser.parse_args()
 
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    state_dir = args.runs_dir / "oracle_state"
-    command = server_command(
-        args.env, port=port, answerer_id="bench-oracle", expert_dir=args.expert_dir, state_dir=state_dir
-    )
-    log = args.runs_dir / "oracle.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("wb") as out:
-        server = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
     results: dict[str, list[dict[str, object]]] = {name: [] for name in args.configs}
     started = time.perf_counter()
-    try:
-        wait_for_oracle(endpoint, args.env)
-        for seed in args.seeds:  # seed-major: a cut-short bench still has every config for the first seeds
-            print(f"seed {seed}", flush=True)
-            for name in args.configs:
-                results[name].append(run_config(name, seed, args, endpoint, args.runs_dir))
-    finally:
-        _stop(server)
-    table = report(results, args.runs_dir, args)
+    for seed in args.seeds:  # seed-major: a cut-short bench still has every config for the first seeds
+        print(f"seed {seed}", flush=True)
+        for name in args.configs:
+            results[name].append(run_config(name, seed, args))
     command_line = "python bench/rlhf_curve.py " + " ".join(sys.argv[1:])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps({"command": command_line, "results": results}, indent=2))
+    table = report(results, args.runs_dir, args)
     header = (
         f"# RLHF learning curves: {args.env}, PPO, {args.timesteps:,} steps, "
         f"seeds {args.seeds}, budget {args.budget}\n\n"
         f"Command: `{command_line}` ({(time.perf_counter() - started) / 60:.0f} min). Final return: mean logged true "
         "episode return over the last 10 % of rollouts.\n\n"
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".md").write_text(header + table + "\n")
-    args.out.with_suffix(".json").write_text(json.dumps({"command": command_line, "results": results}, indent=2))
     plot_runs(
         {name: args.runs_dir / f"{name}_seed{args.seeds[0]}" for name in args.configs},
         args.out.with_suffix(".png"),

@@ -35,7 +35,7 @@ def held_out_correlations(joint_reward: JointReward, held_out: list[RecordedSegm
     actions = np.concatenate([s.segment.actions for s in held_out])
     true = np.concatenate([s.true_rewards for s in held_out])
     z, variance = joint_reward.standardised(observations, actions, update=False)
-    joint = combine(z, variance, joint_reward.combination)
+    joint = joint_reward.shifted(combine(z, variance, joint_reward.combination))
     starts = np.cumsum([0, *(len(s.segment) for s in held_out)])[:-1]
     result = {
         "step": _pearson(joint, true),

@@ -66,6 +66,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--type-costs", type=_weights, default={}, help="costs for --type-choice uncertainty")
     p.add_argument("--segment-choice", choices=[c.value for c in SegmentChoice], default=d.segment_choice.value)
     p.add_argument("--combination", choices=[c.value for c in Combination], default=d.combination.value)
+    p.add_argument("--reward-shift", type=float, default=d.reward_shift,
+                   help="added to the standardised joint reward, then clipped at 0 (0: off)")  # fmt: skip
     p.add_argument("--segment-length", type=int, default=d.segment_length)
     p.add_argument("--n-envs", type=int, default=d.n_envs)
     p.add_argument("--max-in-flight", type=int, default=d.max_in_flight)
@@ -99,6 +101,7 @@ def config_from(args: argparse.Namespace) -> LearnerConfig:
         type_costs=args.type_costs,
         segment_choice=SegmentChoice(args.segment_choice),
         combination=Combination(args.combination),
+        reward_shift=args.reward_shift,
         segment_length=args.segment_length,
         n_envs=args.n_envs,
         max_in_flight=args.max_in_flight,
@@ -145,6 +148,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = config_from(args)
     if config.reward is RewardSource.LEARNED and not config.connect and not config.listen:
         print("learner-client: give --connect (or --listen) for the answerers, or use --reward true", file=sys.stderr)
+        return 2
+    from learner_client.feedback_process import validate
+
+    try:
+        validate(config)
+    except ValueError as error:
+        print(f"learner-client: {error}", file=sys.stderr)
         return 2
     summary = run_learner(config)
     print(summary.describe())

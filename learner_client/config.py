@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from learner_client.joint_reward import Combination
+from learner_client.joint_reward import REWARD_SHIFT, Combination
 from learner_client.selection import SegmentChoice, TypeChoice
 from protocol import FeedbackType
 
@@ -79,6 +79,7 @@ class LearnerConfig:
     type_costs: dict[FeedbackType, float] = field(default_factory=dict)
     segment_choice: SegmentChoice = SegmentChoice.DISAGREEMENT
     combination: Combination = Combination.INVERSE_VARIANCE
+    reward_shift: float = REWARD_SHIFT
     segment_length: int = 50
     n_envs: int = 4
     max_in_flight: int = 8

@@ -37,6 +37,9 @@ from protocol import (
 
 log = logging.getLogger(__name__)
 
+CLOSE_TIMEOUT_S = 5.0
+"""How long ``close`` waits for asks in flight (a person may take minutes; the log keeps them pending)."""
+
 RETRYABLE = {ErrorCode.OVERLOADED, ErrorCode.INTERNAL}
 """Error replies worth asking again (possibly another answerer); others mean the query is wrong."""
 
@@ -100,6 +103,7 @@ class QueryDispatcher:
         self._queue: queue.PriorityQueue[tuple[float, int, Query | None]] = queue.PriorityQueue()
         self._unlogged: dict[str, int] = {}  # submitted, not yet in the store: query id -> items
         self._items: dict[str, int] = {}
+        self._failed_items_of: dict[str, int] = {}
         self._order = 0
         self._lock = threading.Lock()
         self._answerers: dict[FeedbackType, list[str]] = {}
@@ -135,8 +139,9 @@ class QueryDispatcher:
         self._closed.set()
         for _ in self._workers:
             self._put(0.0, None)  # wakes a worker to exit
+        deadline = time.monotonic() + CLOSE_TIMEOUT_S  # asks in flight are abandoned after it: they stay pending
         for worker in self._workers:
-            worker.join(timeout=self.config.timeout_s + 1)
+            worker.join(timeout=max(deadline - time.monotonic(), 0.0))
         self._subscriber.undeclare()
 
     def _enqueue(self, query: Query, delay_s: float) -> None:
@@ -159,7 +164,11 @@ class QueryDispatcher:
                 self._put(due, query)
                 self._closed.wait(min(wait, 0.2))
                 continue
-            self._ask(query)
+            try:
+                self._ask(query)
+            except Exception:  # a worker must survive anything: log, and retry the query later
+                log.exception("asking %s failed unexpectedly", query.query_id)
+                self._retry_or_fail(query, "internal error in the dispatcher")
 
     def _ask(self, query: Query) -> None:
         with self._lock:
@@ -170,11 +179,13 @@ class QueryDispatcher:
             self._done(query.query_id)
             return
         attempt_error: str | None = None
-        started = time.perf_counter()
         try:
             answerer = self._pick(query.feedback_type)
+            if self._closed.is_set():
+                return  # stays pending in the log
             with self._lock:
                 self.stats.sent += 1
+            started = time.perf_counter()
             reply = self.client.ask(query, answerer, timeout=self.config.timeout_s)
         except (NoAnswererError, TimeoutError) as error:
             attempt_error = f"{type(error).__name__}: {error}"
@@ -189,9 +200,14 @@ class QueryDispatcher:
                 if reply.code not in RETRYABLE:
                     self._fail(query, attempt_error)
                     return
+            elif reply.query_id != query.query_id:
+                attempt_error = f"the reply is for query {reply.query_id!r}, not {query.query_id!r}"
             else:
                 self._accept(query, reply, time.perf_counter() - started)
                 return
+        self._retry_or_fail(query, attempt_error)
+
+    def _retry_or_fail(self, query: Query, attempt_error: str | None) -> None:
         self.store.attempted(query.query_id, attempt_error)
         attempts = self.store.attempts(query.query_id)
         if attempts >= self.config.max_attempts:
@@ -201,7 +217,13 @@ class QueryDispatcher:
             self.stats.retried += 1
         self._enqueue(query, delay_s=min(self.config.backoff_s * 2 ** (attempts - 1), 30.0))
 
-    def _pick(self, feedback_type: FeedbackType) -> str:
+    def served_types(self) -> set[FeedbackType]:
+        """The types some live answerer serves now (answerer discovery is cached for
+        ``answerer_refresh_s``; this may ask the network: never call it on the agent's thread)."""
+        self._refresh_answerers()
+        return {t for t, answerers in self._answerers.items() if answerers}
+
+    def _refresh_answerers(self) -> None:
         now = time.monotonic()
         if now - self._answerers_at > self.config.answerer_refresh_s:
             serving: dict[FeedbackType, list[str]] = {}
@@ -209,6 +231,9 @@ class QueryDispatcher:
                 for served in status.feedback_types:
                     serving.setdefault(served, []).append(answerer)
             self._answerers, self._answerers_at = serving, now
+
+    def _pick(self, feedback_type: FeedbackType) -> str:
+        self._refresh_answerers()
         candidates = self._answerers.get(feedback_type, [])
         if not candidates:
             raise NoAnswererError(f"no live answerer serves {feedback_type.value} for {self.env_id}")
@@ -217,19 +242,21 @@ class QueryDispatcher:
             return candidates[self._order % len(candidates)]
 
     def _accept(self, query: Query, reply: Reply, latency_s: float) -> None:
+        with self._lock:
+            self.stats.latencies_s.append(latency_s)  # also when feedback/* delivered it first
         if self.store.answered(reply, latency_s):
             with self._lock:
                 self.stats.answered += 1
-                self.stats.latencies_s.append(latency_s)
             self.on_answer(query, reply)
         self._done(query.query_id)
 
     def _fail(self, query: Query, error: str) -> None:
-        log.warning("query %s (%s) failed: %s", query.query_id, query.feedback_type.value, error)
-        self.store.failed(query.query_id, error)
-        with self._lock:
-            self.stats.failed += 1
-            self.stats.failed_items += self._items.get(query.query_id, 0)
+        if self.store.failed(query.query_id, error):  # not if feedback/* delivered the answer meanwhile
+            log.warning("query %s (%s) failed: %s", query.query_id, query.feedback_type.value, error)
+            with self._lock:
+                self.stats.failed += 1
+                self.stats.failed_items += self._items.get(query.query_id, 0)
+                self._failed_items_of[query.query_id] = self._items.get(query.query_id, 0)
         self._done(query.query_id)
 
     def _done(self, query_id: str) -> None:
@@ -244,11 +271,14 @@ class QueryDispatcher:
             if not isinstance(record, FeedbackRecord) or record.env_id != self.env_id:
                 return
             status = self.store.status_of(record.query.query_id)
-            if status is QueryStatus.PENDING:  # ours, its direct reply lost or not yet arrived
+            if status in (QueryStatus.PENDING, QueryStatus.FAILED):  # ours: its direct reply lost or late
                 if self.store.answered(record.reply, record.latency_s):
                     with self._lock:
                         self.stats.answered += 1
                         self.stats.recovered += 1
+                        if status is QueryStatus.FAILED:  # it counts against the budget again
+                            self.stats.failed -= 1
+                            self.stats.failed_items -= self._failed_items_of.pop(record.query.query_id, 0)
                     self.on_answer(record.query, record.reply)
             elif status is None and self.share and self.store.add_shared(record):
                 with self._lock:

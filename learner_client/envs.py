@@ -11,11 +11,12 @@ reward in ``info["true_reward"]`` for logging.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import gymnasium as gym
@@ -25,8 +26,10 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from learner_client.joint_reward import JointReward
 from oracle_server.simulator import Simulator, make_simulator
-from protocol import Segment, SimState
+from protocol import Segment, SimState, ValidationError
 from protocol.limits import MAX_SEGMENT_STEPS
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -37,11 +40,13 @@ class RecordedSegment:
         segment: observations, actions and start state, as sent to answerers.
         true_rewards: ``(T,)`` the env's rewards (never sent; for correlation metrics only).
         episode_step: the step within its episode where it starts.
+        sequence: its number in the pool (set by ``SegmentPool.add``; -1 before).
     """
 
     segment: Segment
     true_rewards: np.ndarray
     episode_step: int
+    sequence: int = -1
 
 
 class SegmentPool:
@@ -69,6 +74,7 @@ class SegmentPool:
     def add(self, recorded: RecordedSegment) -> None:
         with self._lock:
             self.recorded += 1
+            recorded = replace(recorded, sequence=self.recorded)
             if self.holdout_every and self.recorded % self.holdout_every == 0:
                 self.held_out.append(recorded)
             else:
@@ -141,6 +147,8 @@ class RecordingEnv(gym.Env[np.ndarray, Any]):
         self._observations: list[np.ndarray] = []
         self._actions: list[np.ndarray] = []
         self._rewards: list[float] = []
+        self.invalid_segments = 0
+        """Segments dropped because the protocol refuses them (non-finite values)."""
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -154,7 +162,11 @@ class RecordingEnv(gym.Env[np.ndarray, Any]):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._t >= self._phase and (self._t - self._phase) % self.segment_length == 0:
-            self._start, self._start_t = self.sim.snapshot(), self._t
+            try:
+                self._start, self._start_t = self.sim.snapshot(), self._t
+            except ValidationError as error:  # a state the protocol refuses (NaN): no segment here
+                self.invalid_segments += 1
+                log.warning("no segment from a state the protocol refuses: %s", error)
             self._observations, self._actions, self._rewards = [], [], []
         stored = np.asarray(action, dtype=np.int64).reshape(()) if self._discrete else np.array(action, np.float64)
         if self._start is not None:
@@ -174,9 +186,14 @@ class RecordingEnv(gym.Env[np.ndarray, Any]):
 
     def _emit(self) -> None:
         assert self._start is not None
-        segment = Segment(np.stack(self._observations), np.stack(self._actions), self._start)
+        start, self._start = self._start, None
+        try:
+            segment = Segment(np.stack(self._observations), np.stack(self._actions), start)
+        except ValidationError as error:  # e.g. a NaN in a diverged simulation: not worth a crash
+            self.invalid_segments += 1
+            log.warning("dropped a segment the protocol refuses: %s", error)
+            return
         self.sink(RecordedSegment(segment, np.asarray(self._rewards), self._start_t))
-        self._start = None
 
     def _policy_obs(self) -> np.ndarray:
         return self._obs.astype(self.observation_space.dtype, copy=False)  # type: ignore[arg-type]

@@ -20,7 +20,6 @@ import logging
 import multiprocessing as mp
 import os
 import queue
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -41,6 +40,7 @@ from learner_client.selection import TypeChooser
 from learner_client.trainer import RewardTrainer, TrainerConfig
 from oracle_server.transport import zenoh_config
 from protocol import FeedbackType
+from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +99,20 @@ class FeedbackStats:
     rejected: int = 0
 
 
+def validate(config: LearnerConfig) -> None:
+    """Check the feedback settings here, with their own message, rather than as a child that exits.
+
+    Raises:
+        ValueError: a bad type mix, cost, schedule or query size.
+    """
+    TypeChooser(config.feedback_types, config.type_choice, config.type_mix, config.type_costs)
+    config.schedule_for()
+    if not 1 <= config.items_per_query <= MAX_ITEMS:
+        raise ValueError(f"items per query must be 1-{MAX_ITEMS} (the protocol's limit), got {config.items_per_query}")
+    if not 1 <= config.segment_length <= MAX_SEGMENT_STEPS:
+        raise ValueError(f"segment length must be 1-{MAX_SEGMENT_STEPS}, got {config.segment_length}")
+
+
 def snapshot_from(message: ModelMessage, spec: EncoderSpec) -> RewardSnapshot:
     """Rebuild the stacked reward module of a ``ModelMessage``."""
     models = []
@@ -121,7 +135,7 @@ class _Child:
     def __init__(self, config: LearnerConfig, spec: EncoderSpec, outbox: Any) -> None:
         self.config, self.outbox = config, outbox
         self.pool = SegmentPool()
-        self.joint_reward = JointReward(config.combination)  # the child's own view, for selection
+        self.joint_reward = JointReward(config.combination, config.reward_shift)  # the child's own view, for selection
         self.store = FeedbackStore(config.run_dir / "feedback.sqlite")
         self.session = zenoh.open(zenoh_config("peer", listen=config.listen, connect=config.connect))
         self.net_config = RewardNetConfig(hidden=config.reward_hidden, seed=config.seed)
@@ -217,12 +231,16 @@ class _Child:
         self.trainer.start()
         self.planner.start()
         last_stats = 0.0
+        parent = mp.parent_process()
         try:
             while True:
                 try:
                     kind, payload = inbox.get(timeout=1.0)
                 except queue.Empty:
                     kind, payload = "", None
+                    if parent is not None and not parent.is_alive():
+                        log.warning("the agent's process is gone: stopping")
+                        break
                 if kind == "segment":
                     self.pool.add(payload)
                 elif kind == "step":
@@ -234,10 +252,11 @@ class _Child:
                     self.outbox.put(self.stats())
         finally:
             self.planner.stop()
+            self.dispatcher.close()  # answers still arriving go to the trainer's inbox first
             self.trainer.stop()
+            self.trainer.ingest()
             self.evaluation()
             self.outbox.put(self.stats())
-            self.dispatcher.close()
             self.session.close()
             self.store.close()
             self.outbox.put(None)  # the last message: the child is done
@@ -267,6 +286,7 @@ class FeedbackSide:
 
     def __init__(self, config: LearnerConfig, spec: EncoderSpec, joint_reward: JointReward) -> None:
         self.config, self.spec, self.joint_reward = config, spec, joint_reward
+        validate(config)
         context = mp.get_context("spawn")
         self._to_child: Any = context.Queue()
         self._from_child: Any = context.Queue()
@@ -275,8 +295,9 @@ class FeedbackSide:
         )
         self.stats = FeedbackStats()
         self.models_received = 0
+        self.died = False
+        """The child exited before it was asked to: training goes on with the last model received."""
         self._done = False
-        self._lock = threading.Lock()
 
     def start(self, timeout_s: float = 120.0) -> None:
         """Start the child and wait until it is ready (its Zenoh session is open)."""
@@ -294,20 +315,37 @@ class FeedbackSide:
         raise RuntimeError(f"the feedback process was not ready within {timeout_s} s")
 
     def add_segment(self, recorded: RecordedSegment) -> None:
-        self._to_child.put(("segment", recorded))
+        if not self.died:  # a dead child reads nothing: its pipe would fill and block this process
+            self._to_child.put(("segment", recorded))
 
     def request(self, step: int) -> None:
-        self._to_child.put(("step", step))
+        if not self.died:
+            self._to_child.put(("step", step))
 
     def poll(self) -> int:
         """Take what the child sent (models are published at once); return the models received."""
         received = 0
+        if not self.died and not self._done and not self._process.is_alive():
+            self.died = True
+            self._to_child.cancel_join_thread()  # nothing will read what is still buffered
+            log.error(
+                "the feedback process exited unexpectedly (code %s): no more feedback; training goes on "
+                "with the last reward model received",
+                self._process.exitcode,
+            )
         while True:
             try:
                 message = self._from_child.get_nowait()
             except queue.Empty:
                 return received
             received += self._handle(message)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._handle(self._from_child.get_nowait())
+            except queue.Empty:
+                return
 
     def _handle(self, message: object) -> int:
         if isinstance(message, ModelMessage):
@@ -324,7 +362,11 @@ class FeedbackSide:
 
     def stop(self, timeout_s: float = 90.0) -> None:
         """Ask the child to finish (pending queries stay in the log), take its last counters."""
-        if not self._process.is_alive() and self._done:
+        if self._done or self.died or not self._process.is_alive():
+            if not self._done:
+                self._to_child.cancel_join_thread()
+            self._drain()
+            self._process.join(timeout=5)
             return
         self._to_child.put(("stop", None))
         deadline = time.monotonic() + timeout_s
@@ -338,6 +380,8 @@ class FeedbackSide:
             except queue.Empty:
                 continue
         self._process.join(timeout=max(deadline - time.monotonic(), 1.0))
+        if not self._done:
+            self._to_child.cancel_join_thread()
         if self._process.is_alive():
             log.warning("the feedback process did not stop within %s s; terminating it", timeout_s)
             self._process.terminate()

@@ -29,6 +29,15 @@ class Combination(StrEnum):
     INVERSE_VARIANCE = "inverse_variance"
 
 
+REWARD_SHIFT = 2.0
+"""Added to the joint reward (in standardised units), which is then clipped at 0, so that it is
+almost always positive. Standardised rewards have mean 0, and the models' offset is arbitrary
+(Bradley-Terry is shift-invariant). In environments that end an episode on failure (Hopper,
+Walker2d, Ant, Humanoid, highway-env crashes), a mostly negative reward teaches the agent to end
+its episodes: measured here, Hopper PPO on the unshifted mix reached a true return of 56 where the
+true reward gave 382 at 200k steps. A positive shift means being alive is worth something, as it
+is under all ten environments' own rewards; in the others (no termination) it changes nothing."""
+
 VARIANCE_FLOOR = 1e-3
 """Smallest standardised variance a type is weighted by: keeps one overconfident model from taking
 all the weight."""
@@ -64,8 +73,9 @@ class JointReward:
         combination: average the standardised types, or weight them by inverse uncertainty.
     """
 
-    def __init__(self, combination: Combination | str = Combination.MEAN) -> None:
+    def __init__(self, combination: Combination | str = Combination.MEAN, shift: float = REWARD_SHIFT) -> None:
         self.combination = Combination(combination)
+        self.shift = float(shift)
         self._snapshot: RewardSnapshot | None = None
         self._stats: RunningMeanStd | None = None
         self._lock = threading.Lock()
@@ -142,7 +152,13 @@ class JointReward:
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray, update: bool = True) -> np.ndarray:
         z, variance = self.standardised(observations, actions, update)
-        return combine(z, variance, self.combination)
+        return self.shifted(combine(z, variance, self.combination), has_model=len(z) > 0)
+
+    def shifted(self, joint: np.ndarray, has_model: bool = True) -> np.ndarray:
+        """``max(joint + shift, 0)`` (no shift, ``shift = 0``; zeros before any model)."""
+        if self.shift == 0.0 or not has_model:
+            return joint
+        return np.maximum(joint + self.shift, 0.0).astype(np.float32)
 
 
 def combine(z: np.ndarray, variance: np.ndarray, combination: Combination | str) -> np.ndarray:

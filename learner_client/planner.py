@@ -19,6 +19,7 @@ from learner_client.dispatcher import QueryDispatcher
 from learner_client.envs import SegmentPool
 from learner_client.joint_reward import JointReward
 from learner_client.selection import (
+    PAIR_QUERY_TYPES,
     PredictionCache,
     SegmentChoice,
     TypeChooser,
@@ -72,6 +73,7 @@ class QueryPlanner:
         self._step = 0
         self._rng = np.random.default_rng(seed)
         self._cache = PredictionCache()
+        self._asked_segments: set[int] = set()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="query-planner", daemon=True)
@@ -108,22 +110,39 @@ class QueryPlanner:
                 log.exception("query planning failed")
 
     def plan(self, step: int) -> int:
-        """Send queries until the schedule's target for ``step`` is met (or the pool or the
-        in-flight limit stops it); return how many were sent."""
+        """Send queries until the schedule's target for ``step`` is met (or the pool, the
+        in-flight limit or the answerers stop it); return how many were sent.
+
+        Segments already asked about are not asked again. A type no live answerer serves is not
+        chosen. Under the uncertainty choice, a type never asked goes first; one asked but still
+        without a model (answers in flight, or none labelled, e.g. corrections that found nothing
+        better) comes last, so it cannot take the whole budget.
+        """
         target = self.schedule.target(step)
-        candidates = self.pool.snapshot()
+        available = self.dispatcher.served_types()
         sent = 0
         while self.asked_items() < target and self.dispatcher.pending() < self.max_in_flight:
+            candidates = [c for c in self.pool.snapshot() if c.sequence not in self._asked_segments]
+            shortfall = target - self.asked_items()
             uncertainties = type_uncertainties(self.joint_reward, candidates[-64:], self.chooser.types, self._cache)
-            feedback_type = self.chooser.choose(uncertainties)
-            n = min(self.items_per_query, target - self.asked_items())
+            for asked_type, asked in self.asked_per_type.items():
+                if asked and not np.isfinite(uncertainties.get(asked_type, np.inf)):
+                    uncertainties[asked_type] = 0.0
+            feedback_type = self.chooser.choose(uncertainties, available)
+            if feedback_type is None:
+                break  # no live answerer serves any of our types (yet)
+            n = min(self.items_per_query, shortfall)
+            per_item = 2 if feedback_type in PAIR_QUERY_TYPES else 1
+            if len(candidates) < n * per_item:
+                break  # wait for fresh behaviour rather than ask about the same segments again
             items = select_items(
                 feedback_type, candidates, n, self.segment_choice, self.joint_reward, self._rng, cache=self._cache
             )
             if not items:
-                break  # not enough behaviour recorded yet
+                break
             query = build_query(uuid.uuid4().hex[:16], self.env_id, feedback_type, items)
             self.dispatcher.submit(query, len(items))
+            self._asked_segments.update(s.sequence for item in items for s in item)
             self._asked += len(items)
             self.asked_per_type[feedback_type] += len(items)
             sent += 1

@@ -10,9 +10,15 @@ import numpy as np
 
 
 def read_progress(run_dir: Path, columns: Sequence[str]) -> dict[str, np.ndarray]:
-    """The given columns of a run's ``progress.csv`` (NaN where a row has no value)."""
-    with (run_dir / "logs" / "progress.csv").open() as f:
-        rows = list(csv.DictReader(f))
+    """The given columns of a run's ``progress.csv``, after those of the earlier parts of a resumed
+    run (``progress.1.csv``, ...); NaN where a row has no value."""
+    logs = run_dir / "logs"
+    parts = [*sorted(logs.glob("progress.*.csv"), key=lambda p: int(p.stem.split(".")[1])), logs / "progress.csv"]
+    rows: list[dict[str, str]] = []
+    for part in parts:
+        if part.is_file():
+            with part.open() as f:
+                rows += list(csv.DictReader(f))
     return {c: np.array([float(r[c]) if r.get(c) not in (None, "") else np.nan for r in rows]) for c in columns}
 
 

@@ -121,12 +121,14 @@ class FeedbackStore:
             )
             return cursor.rowcount == 1
 
-    def failed(self, query_id: str, error: str) -> None:
+    def failed(self, query_id: str, error: str) -> bool:
+        """Mark a pending query failed; False if it was not pending (answered meanwhile)."""
         with self._lock:
-            self._db.execute(
+            cursor = self._db.execute(
                 "UPDATE queries SET status = ?, error = ? WHERE query_id = ? AND status = ?",
                 (QueryStatus.FAILED, error, query_id, QueryStatus.PENDING),
             )
+            return cursor.rowcount == 1
 
     def add_shared(self, record: FeedbackRecord) -> bool:
         """Store another learner's answered query seen on ``feedback/*``; False if known already."""

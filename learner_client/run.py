@@ -145,7 +145,7 @@ def run_learner(config: LearnerConfig) -> RunSummary:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
     learned = config.reward is RewardSource.LEARNED
-    joint_reward = JointReward(config.combination)
+    joint_reward = JointReward(config.combination, config.reward_shift)
     side: FeedbackSide | None = None
     sink = _Sink()
     base_env = make_vec_env(config, sink)
@@ -166,12 +166,12 @@ def run_learner(config: LearnerConfig) -> RunSummary:
         print(f"resuming {run_dir} at {model.num_timesteps:,} steps")
     else:
         model = algorithm("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **kwargs)
+    _keep_earlier_progress(run_dir / "logs")
     model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"]))
     saver = _Checkpoint(run_dir, config.checkpoint_every, env)
     callbacks: list[BaseCallback] = [saver]
     feedback: FeedbackCallback | None = None
     remaining = config.total_timesteps - model.num_timesteps
-    started = time.perf_counter()
     try:
         if learned:
             side = FeedbackSide(config, spec, joint_reward)
@@ -179,6 +179,7 @@ def run_learner(config: LearnerConfig) -> RunSummary:
             sink.target = side.add_segment
             feedback = FeedbackCallback(side, joint_reward, reward_env)
             callbacks.append(feedback)
+        started = time.perf_counter()  # after the feedback process's start-up: steps/s is the agent's
         if remaining > 0:
             model.learn(
                 remaining, callback=CallbackList(callbacks), reset_num_timesteps=False, progress_bar=config.progress_bar
@@ -193,6 +194,17 @@ def run_learner(config: LearnerConfig) -> RunSummary:
         if side is not None:
             side.stop()
         env.close()
+
+
+def _keep_earlier_progress(log_dir: Path) -> None:
+    """SB3's CSV logger truncates ``progress.csv``: a resumed run first renames the earlier one to
+    ``progress.<k>.csv`` (``plots.read_progress`` reads them all, in order)."""
+    current = log_dir / "progress.csv"
+    if current.is_file() and current.stat().st_size > 0:
+        k = 1
+        while (log_dir / f"progress.{k}.csv").exists():
+            k += 1
+        current.rename(log_dir / f"progress.{k}.csv")
 
 
 class _Sink:

@@ -14,7 +14,7 @@ candidate subset ``oversample`` times larger than needed.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from enum import StrEnum
 
 import numpy as np
@@ -156,25 +156,35 @@ class TypeChooser:
         self._rng = np.random.default_rng(seed)
         self._turn = 0
 
-    def choose(self, uncertainties: Mapping[FeedbackType, float] | None = None) -> FeedbackType:
-        """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy)."""
+    def choose(
+        self,
+        uncertainties: Mapping[FeedbackType, float] | None = None,
+        available: Collection[FeedbackType] | None = None,
+    ) -> FeedbackType | None:
+        """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy), among
+        the ``available`` ones (those a live answerer serves; default all); None if none is."""
+        types = self.types if available is None else tuple(t for t in self.types if t in available)
+        if not types:
+            return None
         if self.strategy is TypeChoice.ROUND_ROBIN:
-            chosen = self.types[self._turn % len(self.types)]
+            chosen = types[self._turn % len(types)]
             self._turn += 1
             return chosen
         if self.strategy is TypeChoice.RANDOM:
-            return self.types[int(self._rng.integers(len(self.types)))]
+            return types[int(self._rng.integers(len(types)))]
         if self.strategy is TypeChoice.MIX:
-            return self.types[int(self._rng.choice(len(self.types), p=self.weights))]
+            weights = np.array([self.weights[self.types.index(t)] for t in types])
+            if weights.sum() <= 0:
+                return None
+            return types[int(self._rng.choice(len(types), p=weights / weights.sum()))]
         if uncertainties is None:
             raise ValueError("the uncertainty strategy needs the types' uncertainties")
-        untrained = [t for t in self.types if not np.isfinite(uncertainties.get(t, float("inf")))]
+        untrained = [t for t in types if not np.isfinite(uncertainties.get(t, float("inf")))]
         if untrained:  # a type with no model yet: ask it first, in turn
             chosen = untrained[self._turn % len(untrained)]
             self._turn += 1
             return chosen
-        scores = {t: uncertainties[t] / self.costs[t] for t in self.types}
-        return max(self.types, key=lambda t: scores[t])
+        return max(types, key=lambda t: uncertainties[t] / self.costs[t])
 
 
 def select_items(

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from learner_client.joint_reward import VARIANCE_FLOOR, Combination, JointReward, RewardSnapshot, combine
+from learner_client.joint_reward import (
+    REWARD_SHIFT,
+    VARIANCE_FLOOR,
+    Combination,
+    JointReward,
+    RewardSnapshot,
+    combine,
+)
 from learner_client.reward_model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from protocol import FeedbackType
 
@@ -210,5 +217,21 @@ def test_joint_reward_is_the_combination_of_its_standardised_types() -> None:
         joint = JointReward(combination)
         joint.publish(_snapshot(), *_pairs(200, 12))
         z, variance = joint.standardised(obs, act, update=False)
-        assert np.allclose(joint(obs, act, update=False), combine(z, variance, combination))
+        expected = np.maximum(combine(z, variance, combination) + REWARD_SHIFT, 0.0)  # the default shift
+        assert np.allclose(joint(obs, act, update=False), expected)
     assert JointReward("inverse_variance").combination is Combination.INVERSE_VARIANCE
+
+
+def test_the_joint_reward_is_shifted_positive_and_clipped_at_zero() -> None:
+    """Standardised rewards have mean 0: shifted by ``shift`` and clipped at 0 they are almost all
+    positive (being alive is worth something), in the same order; no model still gives zeros."""
+    observations, actions = _pairs(500, seed=0)
+    unshifted, shifted = JointReward(shift=0.0), JointReward(shift=REWARD_SHIFT)
+    assert (shifted(observations, actions) == 0).all()
+    for joint in (unshifted, shifted):
+        joint.publish(_snapshot(), observations, actions)
+    z = unshifted(observations, actions, update=False)
+    r = shifted(observations, actions, update=False)
+    np.testing.assert_allclose(r, np.maximum(z + REWARD_SHIFT, 0.0), rtol=1e-6, atol=1e-6)
+    assert abs(float(z.mean())) < 0.1 and (r > 0).mean() > 0.95
+    assert (np.argsort(z[r > 0]) == np.argsort(r[r > 0])).all()

@@ -87,8 +87,9 @@ def linear_snapshot(
 
 def exact_joint_reward(snapshot: RewardSnapshot) -> JointReward:
     """A joint reward over ``snapshot`` standardised by mean 0 and variance 1, with so much weight
-    that scoring barely moves them: it returns the models' own outputs (to float32 precision)."""
-    joint_reward = JointReward()
+    that scoring barely moves them: it returns the models' own outputs (to float32 precision), with
+    no shift."""
+    joint_reward = JointReward(shift=0.0)
     n = len(snapshot.trained)
     joint_reward.publish_with_stats(snapshot, np.zeros(n), np.ones(n), count=1e15)
     return joint_reward
