@@ -16,7 +16,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from oracle_server.envs import ENV_IDS as ENV_IDS
 from oracle_server.envs import HIGHWAY_ENV_IDS as HIGHWAY_ENV_IDS
+from oracle_server.envs import METAWORLD_ENV_IDS as METAWORLD_ENV_IDS
 from oracle_server.envs import MUJOCO_ENV_IDS as MUJOCO_ENV_IDS
 from oracle_server.envs import make_env
 from protocol import Backend, Segment, SimState
@@ -236,24 +238,127 @@ class HighwaySimulator:
         self.env.close()
 
 
-Simulator = MujocoSimulator | HighwaySimulator
-"""A simulator with exact restore; Meta-World's backend comes next with the same methods."""
+class MetaWorldSimulator:
+    """One Meta-World MT1 env (``make_env(task_name, seed=0)``) with exact state save and restore.
+
+    The snapshot: the task vector (``_last_rand_vec``: Meta-World draws a new task at every reset,
+    and the reward reads the goal and the objects' initial positions derived from it), the
+    ``mjSTATE_INTEGRATION`` state (mocap included), the previous-frame part of the observation (each
+    observation stacks the last frame), ``curr_path_length`` and the TimeLimit counter. Restore: set
+    the task and reset the unwrapped env (only when the task differs from the current one), set the
+    state, ``mj_forward``, set it again (the warm start), then the counters. Meta-World's own
+    ``get_env_state``/``set_env_state`` is not exact (0.15 apart); this is bit-exact (tested).
+
+    Args:
+        env_id: a Meta-World task name (see ``METAWORLD_ENV_IDS``).
+    """
+
+    backend = Backend.METAWORLD
+    FRAME = 18
+    """Length of one frame in Meta-World v3 observations (hand, gripper, two objects)."""
+
+    def __init__(self, env_id: str) -> None:
+        self.env_id = env_id
+        self.env = make_env(env_id, seed=0)  # seed 0: the same task list as every other process
+        unwrapped: Any = self.env.unwrapped  # Meta-World's SawyerXYZEnv: its attributes are untyped
+        self._unwrapped = unwrapped
+        self._frozen_by_default = bool(self._unwrapped._freeze_rand_vec)
+        self.env.reset(seed=0)
+        self._time_limit = _find_time_limit(self.env)
+        self.max_episode_steps = self._time_limit._max_episode_steps if self._time_limit else None
+        self._model, self._data = self._unwrapped.model, self._unwrapped.data
+        self.state_size = mujoco.mj_stateSize(self._model, _INTEGRATION)
+        """Length of ``SimState.physics`` for this env."""
+        self.action_space = self.env.action_space
+        self.observation_space = self.env.observation_space
+        self._obs = np.zeros(self.observation_space.shape or (), dtype=np.float64)
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self._unwrapped._freeze_rand_vec = self._frozen_by_default  # a restore froze it: tasks vary again
+        obs, _ = self.env.reset(seed=seed)
+        self._obs = np.asarray(obs, dtype=np.float64)
+        return self._obs
+
+    def snapshot(self) -> SimState:
+        physics = np.empty(self.state_size, dtype=np.float64)
+        mujoco.mj_getState(self._model, self._data, physics, _INTEGRATION)
+        elapsed = self._time_limit._elapsed_steps if self._time_limit else 0
+        return SimState(
+            backend=self.backend,
+            elapsed_steps=int(elapsed or 0),
+            physics=physics,
+            prev_obs=self._obs[self.FRAME : 2 * self.FRAME].copy(),
+            path_length=int(self._unwrapped.curr_path_length),
+            task=np.array(self._unwrapped._last_rand_vec, dtype=np.float64),
+        )
+
+    def restore(self, state: SimState) -> np.ndarray:
+        """Restore ``state`` and return the observation there, ``obs_shape`` float64.
+
+        Raises:
+            RestoreError: the state is not one this simulator can restore.
+        """
+        if state.backend is not self.backend:
+            raise RestoreError(f"{self.env_id} restores backend 'metaworld', not {state.backend.value!r}")
+        assert state.physics is not None and state.prev_obs is not None and state.task is not None  # SimState
+        assert state.path_length is not None
+        if state.physics.shape != (self.state_size,):
+            raise RestoreError(
+                f"start.physics has {state.physics.size} values; {self.env_id} needs {self.state_size} "
+                "(the mjSTATE_INTEGRATION state)"
+            )
+        if state.prev_obs.shape != (self.FRAME,):
+            raise RestoreError(f"start.prev_obs has {state.prev_obs.size} values; {self.env_id} needs {self.FRAME}")
+        current_task = np.asarray(self._unwrapped._last_rand_vec, dtype=np.float64)
+        if state.task.shape != current_task.shape:
+            raise RestoreError(f"start.task has {state.task.size} values; {self.env_id} needs {current_task.size}")
+        if self.max_episode_steps is not None and state.elapsed_steps >= self.max_episode_steps:
+            raise RestoreError(
+                f"start.elapsed_steps {state.elapsed_steps} is at or past the time limit {self.max_episode_steps}"
+            )
+        if not np.array_equal(current_task, state.task) or not self._unwrapped._freeze_rand_vec:
+            self._unwrapped._last_rand_vec = np.array(state.task)
+            self._unwrapped._freeze_rand_vec = True
+            self._unwrapped.reset()  # places objects and goal for this task, and what the reward derives from them
+        physics = np.array(state.physics, dtype=np.float64)
+        mujoco.mj_setState(self._model, self._data, physics, _INTEGRATION)
+        mujoco.mj_forward(self._model, self._data)
+        mujoco.mj_setState(self._model, self._data, physics, _INTEGRATION)  # the warm start again
+        self._unwrapped.curr_path_length = state.path_length
+        if self._time_limit is not None:
+            self._time_limit._elapsed_steps = state.elapsed_steps  # type: ignore[assignment]
+        current = np.asarray(self._unwrapped._get_curr_obs_combined_no_goal(), dtype=np.float64)
+        self._unwrapped._prev_obs = current.copy()  # as after the step that led here
+        goal = np.asarray(self._unwrapped._get_pos_goal(), dtype=np.float64)
+        self._obs = np.concatenate([current, np.asarray(state.prev_obs, dtype=np.float64), goal])
+        return self._obs
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        self._obs = np.asarray(obs, dtype=np.float64)
+        return self._obs, float(reward), bool(terminated), bool(truncated)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+Simulator = MujocoSimulator | HighwaySimulator | MetaWorldSimulator
+"""A simulator with exact restore of a ``SimState``, one class per backend."""
 
 
 def make_simulator(env_id: str) -> Simulator:
     """Make the simulator for ``env_id``.
 
     Raises:
-        ValueError: the environment has no exact-restore backend yet.
+        ValueError: an environment the project does not know.
     """
     if env_id in MUJOCO_ENV_IDS:
         return MujocoSimulator(env_id)
     if env_id in HIGHWAY_ENV_IDS:
         return HighwaySimulator(env_id)
-    raise ValueError(
-        f"no exact-restore simulator for {env_id!r}; supported now: {', '.join((*MUJOCO_ENV_IDS, *HIGHWAY_ENV_IDS))} "
-        "(the Meta-World backend comes with the experts-and-environments issue)"
-    )
+    if env_id in METAWORLD_ENV_IDS:
+        return MetaWorldSimulator(env_id)
+    raise ValueError(f"no exact-restore simulator for {env_id!r}; known: {', '.join(ENV_IDS)}")
 
 
 def replay(sim: Simulator, segment: Segment, *, rtol: float, atol: float) -> np.ndarray:

@@ -51,7 +51,7 @@ from protocol.messages import (
 
 def _sim_state_to_wire(state: SimState) -> dict[str, Any]:
     wire: dict[str, Any] = {"backend": state.backend.value, "elapsed_steps": state.elapsed_steps}
-    for name in ("physics", "prev_obs", "action_history"):
+    for name in ("physics", "prev_obs", "action_history", "task"):
         value = getattr(state, name)
         if value is not None:
             wire[name] = encode_array(value)
@@ -67,10 +67,12 @@ def _sim_state_from_wire(wire: Any) -> SimState:
         "start",
         wire,
         required={"backend", "elapsed_steps"},
-        optional={"physics", "prev_obs", "action_history", "path_length", "reset_seed"},
+        optional={"physics", "prev_obs", "action_history", "task", "path_length", "reset_seed"},
     )
     arrays = {
-        k: decode_array(f"start.{k}", fields[k]) for k in ("physics", "prev_obs", "action_history") if k in fields
+        k: decode_array(f"start.{k}", fields[k])
+        for k in ("physics", "prev_obs", "action_history", "task")
+        if k in fields
     }
     return SimState(
         backend=_enum("start.backend", Backend, fields["backend"]),

@@ -20,7 +20,7 @@ from protocol.arrays import check_array
 from protocol.errors import ErrorCode, ValidationError
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS, MAX_STATUS_DETAILS, MAX_STRING_LENGTH
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Version of the message schema. Answerers reply ``schema_version_mismatch`` to any other."""
 
 _ID_PATTERN = re.compile(r"[A-Za-z0-9_.:\-]+")
@@ -58,7 +58,7 @@ class Backend(StrEnum):
 
 _REQUIRED_STATE_FIELDS: dict[Backend, tuple[str, ...]] = {
     Backend.MUJOCO: ("physics",),
-    Backend.METAWORLD: ("physics", "prev_obs", "path_length"),
+    Backend.METAWORLD: ("physics", "prev_obs", "path_length", "task"),
     Backend.HIGHWAY: ("reset_seed", "action_history"),
 }
 
@@ -98,9 +98,11 @@ class SimState:
         backend: which restore procedure applies (see ``Backend``).
         elapsed_steps: steps since reset (the TimeLimit counter), >= 0.
         physics: ``(n,)`` float64, MuJoCo ``mjSTATE_INTEGRATION`` state (mujoco, metaworld).
-        prev_obs: Meta-World's ``_prev_obs`` (the previous-frame part of its observation, ``(18,)``
-            in v3), float64 (metaworld).
+        prev_obs: the previous-frame part of the observation at the snapshot (Meta-World stacks
+            the last frame into each observation: ``obs[18:36]`` in v3), float64 (metaworld).
         path_length: Meta-World's ``curr_path_length`` (metaworld).
+        task: Meta-World's task vector ``_last_rand_vec`` (the episode's object and goal
+            positions), float64 (metaworld).
         reset_seed: the seed passed to ``reset`` (highway).
         action_history: ``(elapsed_steps,)`` int64, actions taken since that reset (highway).
     """
@@ -112,6 +114,7 @@ class SimState:
     path_length: int | None = None
     reset_seed: int | None = None
     action_history: np.ndarray | None = None
+    task: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.backend, Backend):
@@ -121,6 +124,8 @@ class SimState:
             object.__setattr__(self, "physics", check_array("start.physics", self.physics, ndim=1, kind="f"))
         if self.prev_obs is not None:
             object.__setattr__(self, "prev_obs", check_array("start.prev_obs", self.prev_obs, ndim=1, kind="f"))
+        if self.task is not None:
+            object.__setattr__(self, "task", check_array("start.task", self.task, ndim=1, kind="f"))
         if self.path_length is not None:
             object.__setattr__(self, "path_length", _check_int("start.path_length", self.path_length, minimum=0))
         if self.reset_seed is not None:

@@ -215,7 +215,7 @@ def test_restore_refuses_physics_of_the_wrong_size(
     "state",
     [
         SimState(Backend.HIGHWAY, 3, reset_seed=1, action_history=np.zeros(3, dtype=np.int64)),
-        SimState(Backend.METAWORLD, 3, physics=np.zeros(58), prev_obs=np.zeros(18), path_length=3),
+        SimState(Backend.METAWORLD, 3, physics=np.zeros(58), prev_obs=np.zeros(18), path_length=3, task=np.zeros(6)),
     ],
     ids=["highway", "metaworld"],
 )

@@ -27,8 +27,9 @@ class Make:
             p.Backend.METAWORLD,
             elapsed,
             physics=np.arange(9, dtype=np.float64) / 7.0,
-            prev_obs=np.linspace(0.0, 1.0, 39),
+            prev_obs=np.linspace(0.0, 1.0, 18),
             path_length=elapsed,
+            task=np.array([0.05, 0.6, 0.02, 0.0, 0.84, 0.02]),
         )
 
     @staticmethod

@@ -76,12 +76,26 @@ def test_segment_holds_a_read_only_copy() -> None:
     [
         ({"backend": p.Backend.MUJOCO}, "start.physics: required for backend 'mujoco'"),
         (
-            {"backend": p.Backend.METAWORLD, "physics": np.zeros(3), "path_length": 0},
+            {"backend": p.Backend.METAWORLD, "physics": np.zeros(3), "path_length": 0, "task": np.zeros(6)},
             "start.prev_obs: required for backend 'metaworld'",
         ),
         (
-            {"backend": p.Backend.METAWORLD, "physics": np.zeros(3), "prev_obs": np.zeros(39)},
+            {"backend": p.Backend.METAWORLD, "physics": np.zeros(3), "prev_obs": np.zeros(18), "task": np.zeros(6)},
             "start.path_length: required for backend 'metaworld'",
+        ),
+        (
+            {"backend": p.Backend.METAWORLD, "physics": np.zeros(3), "prev_obs": np.zeros(18), "path_length": 0},
+            "start.task: required for backend 'metaworld'",
+        ),
+        (
+            {
+                "backend": p.Backend.METAWORLD,
+                "physics": np.zeros(3),
+                "prev_obs": np.zeros(18),
+                "path_length": 0,
+                "task": np.array([0.0, np.inf]),
+            },
+            "start.task: contains",
         ),
         (
             {"backend": p.Backend.HIGHWAY, "action_history": np.zeros(0, np.int64)},
@@ -101,7 +115,13 @@ def test_segment_holds_a_read_only_copy() -> None:
             "start.action_history: dtype float64 not allowed",
         ),
         (
-            {"backend": p.Backend.METAWORLD, "physics": np.zeros(3), "prev_obs": np.zeros(3), "path_length": True},
+            {
+                "backend": p.Backend.METAWORLD,
+                "physics": np.zeros(3),
+                "prev_obs": np.zeros(3),
+                "path_length": True,
+                "task": np.zeros(6),
+            },
             "start.path_length: expected an integer, got bool",
         ),
     ],

@@ -1,0 +1,104 @@
+"""The query planner over a real dispatcher and Zenoh, against a scripted answerer that serves
+ratings only: it never asks a type nobody serves, never asks about a segment twice, and waits for
+fresh behaviour instead."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+import protocol as p
+from learner_client.config import FeedbackSchedule
+from learner_client.dispatcher import QueryDispatcher
+from learner_client.envs import RecordedSegment, SegmentPool
+from learner_client.joint_reward import JointReward
+from learner_client.planner import QueryPlanner
+from learner_client.records import FeedbackStore
+from learner_client.selection import SegmentChoice, TypeChoice, TypeChooser
+from tests.learner_client.test_dispatcher import FAST, Answers, ScriptedAnswerer, sessions, wait_until
+
+__all__ = ["sessions"]  # the fixture, used by name
+
+
+def recorded(seed: int) -> RecordedSegment:
+    rng = np.random.default_rng(seed)
+    start = p.SimState(p.Backend.MUJOCO, elapsed_steps=0, physics=rng.normal(size=30))
+    segment = p.Segment(rng.normal(size=(5, 11)), rng.normal(size=(5, 3)), start)
+    return RecordedSegment(segment, np.zeros(5), episode_step=0)
+
+
+def test_only_served_types_and_never_the_same_segment_twice(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    learner, answerer_session = sessions
+    answerer = ScriptedAnswerer(
+        answerer_session, lambda q, _: p.RatingReply(q.query_id, "scripted", ratings=(5,) * len(q.segments))
+    )
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    answers = Answers()
+    dispatcher = QueryDispatcher(learner, "Hopper-v5", store, answers, config=FAST)
+    pool = SegmentPool(holdout_every=0)
+    for seed in range(12):
+        pool.add(recorded(seed))
+    planner = QueryPlanner(
+        "Hopper-v5",
+        pool,
+        FeedbackSchedule(budget=40, total_timesteps=1000, initial_fraction=1.0),
+        TypeChooser(tuple(p.FeedbackType), TypeChoice.UNCERTAINTY),  # all six asked for, one served
+        SegmentChoice.RANDOM,
+        items_per_query=4,
+        max_in_flight=8,
+        dispatcher=dispatcher,
+        joint_reward=JointReward(),
+    )
+    try:
+        wait_until(lambda: p.FeedbackType.RATING in dispatcher.served_types())
+        assert planner.plan(step=0) == 3  # 12 fresh segments: three queries of 4, then it waits
+        assert planner.plan(step=0) == 0
+        assert planner.asked_per_type[p.FeedbackType.RATING] == 12
+        assert sum(planner.asked_per_type.values()) == 12  # no other type: nobody serves them
+        for seed in range(12, 16):  # fresh behaviour: one more query
+            pool.add(recorded(seed))
+        assert planner.plan(step=0) == 1
+        wait_until(lambda: len(answers.got) == 4 and dispatcher.pending() == 0)
+        asked = [s.observations.tobytes() for q, _ in answers.got for s in q.segments]  # type: ignore[attr-defined]
+        assert len(asked) == len(set(asked)) == 16
+        assert {q.feedback_type for q, _ in answers.got} == {p.FeedbackType.RATING}
+        assert planner.asked_items() == 16
+    finally:
+        dispatcher.close()
+        answerer.close()
+        store.close()
+
+
+def test_nothing_is_asked_while_no_answerer_serves_a_type(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    learner, _ = sessions
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    dispatcher = QueryDispatcher(learner, "Hopper-v5", store, Answers(), config=FAST)
+    pool = SegmentPool(holdout_every=0)
+    for seed in range(8):
+        pool.add(recorded(seed))
+    planner = QueryPlanner(
+        "Hopper-v5",
+        pool,
+        FeedbackSchedule(budget=8, total_timesteps=1000, initial_fraction=1.0),
+        TypeChooser((p.FeedbackType.RATING,), TypeChoice.ROUND_ROBIN),
+        SegmentChoice.RANDOM,
+        items_per_query=4,
+        max_in_flight=8,
+        dispatcher=dispatcher,
+        joint_reward=JointReward(),
+    )
+    try:
+        started = time.monotonic()
+        assert planner.plan(step=0) == 0  # no doomed queries: they would fail and be asked again
+        assert time.monotonic() - started < 5.0
+        assert store.counts() == {}
+    finally:
+        dispatcher.close()
+        store.close()
