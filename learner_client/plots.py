@@ -31,12 +31,14 @@ def plot_runs(runs: Mapping[str, Path], out: Path, title: str) -> Path:
     import matplotlib.pyplot as plt
 
     fig, (returns_ax, corr_ax) = plt.subplots(1, 2, figsize=(12, 4.5))
-    for label, run_dir in runs.items():
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (label, run_dir) in enumerate(runs.items()):
+        colour = colours[i % len(colours)]  # one colour per run in both panels
         data = read_progress(run_dir, ["time/total_timesteps", "rollout/ep_rew_mean", "reward/corr_step"])
         steps = data["time/total_timesteps"]
-        returns_ax.plot(steps, data["rollout/ep_rew_mean"], label=label)
+        returns_ax.plot(steps, data["rollout/ep_rew_mean"], label=label, color=colour)
         if np.isfinite(data["reward/corr_step"]).any():
-            corr_ax.plot(steps, data["reward/corr_step"], label=label)
+            corr_ax.plot(steps, data["reward/corr_step"], label=label, color=colour)
     returns_ax.set(xlabel="environment steps", ylabel="true episode return", title=title)
     corr_ax.set(xlabel="environment steps", ylabel="Pearson r, learned vs true reward", ylim=(-0.2, 1.0),
                 title="learned reward on held-out segments")  # fmt: skip
