@@ -16,12 +16,14 @@ through ``multiprocessing`` pipes on this machine only; nothing pickled ever cro
 
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing as mp
 import os
 import queue
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -97,6 +99,54 @@ class FeedbackStats:
     version: int = 0
     rounds: int = 0
     rejected: int = 0
+
+
+def save_model_message(message: ModelMessage, path: Path) -> None:
+    """Write a ``ModelMessage`` as a plain ``.npz`` (no pickle), beside the agent's checkpoint."""
+    arrays: dict[str, np.ndarray] = {
+        "meta": np.array(
+            json.dumps(
+                {
+                    "version": message.version,
+                    "trained": [t.value for t in message.trained],
+                    "net_config": asdict(message.net_config),
+                    "input_dim": message.input_dim,
+                    "stats_count": message.stats_count,
+                }
+            )
+        ),
+        "stats_mean": message.stats_mean,
+        "stats_var": message.stats_var,
+        **{f"encoder.{k}": v for k, v in message.encoder.items()},
+        **{f"model{i}.{k}": v for i, state in enumerate(message.states) for k, v in state.items()},
+    }
+    partial = path.with_name(path.name + ".partial.npz")
+    np.savez(partial, **arrays)  # type: ignore[arg-type]
+    os.replace(partial, path)  # a crash mid-write leaves the previous file whole
+
+
+def load_model_message(path: Path) -> ModelMessage:
+    """Read what ``save_model_message`` wrote."""
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        config = meta["net_config"]
+        states = []
+        for i in range(len(meta["trained"])):
+            prefix = f"model{i}."
+            states.append({k[len(prefix) :]: np.array(data[k]) for k in data.files if k.startswith(prefix)})
+        return ModelMessage(
+            version=int(meta["version"]),
+            trained=tuple(FeedbackType(t) for t in meta["trained"]),
+            net_config=RewardNetConfig(
+                hidden=tuple(config["hidden"]), n_masks=config["n_masks"], scale=config["scale"], seed=config["seed"]
+            ),
+            input_dim=int(meta["input_dim"]),
+            states=tuple(states),
+            encoder={k.split(".", 1)[1]: np.array(data[k]) for k in data.files if k.startswith("encoder.")},
+            stats_mean=np.array(data["stats_mean"]),
+            stats_var=np.array(data["stats_var"]),
+            stats_count=float(meta["stats_count"]),
+        )
 
 
 def validate(config: LearnerConfig) -> None:
@@ -295,6 +345,7 @@ class FeedbackSide:
         )
         self.stats = FeedbackStats()
         self.models_received = 0
+        self.last_model: ModelMessage | None = None
         self.died = False
         """The child exited before it was asked to: training goes on with the last model received."""
         self._done = False
@@ -340,6 +391,13 @@ class FeedbackSide:
                 return received
             received += self._handle(message)
 
+    def publish(self, message: ModelMessage) -> None:
+        """Score with ``message``'s models from now on (also used to restore a resumed run's)."""
+        self.joint_reward.publish_with_stats(
+            snapshot_from(message, self.spec), message.stats_mean, message.stats_var, message.stats_count
+        )
+        self.last_model = message
+
     def _drain(self) -> None:
         while True:
             try:
@@ -349,9 +407,7 @@ class FeedbackSide:
 
     def _handle(self, message: object) -> int:
         if isinstance(message, ModelMessage):
-            self.joint_reward.publish_with_stats(
-                snapshot_from(message, self.spec), message.stats_mean, message.stats_var, message.stats_count
-            )
+            self.publish(message)
             self.models_received += 1
             return 1
         if isinstance(message, FeedbackStats):

@@ -28,13 +28,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from learner_client.callback import FeedbackCallback
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.envs import LearnedRewardVecEnv, RecordedSegment, RecordingEnv
-from learner_client.feedback_process import EncoderSpec, FeedbackSide
+from learner_client.feedback_process import EncoderSpec, FeedbackSide, load_model_message, save_model_message
 from learner_client.joint_reward import JointReward
 from oracle_server.expert_recipes import load_recipes
 
 log = logging.getLogger(__name__)
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
+REWARD_MODELS_FILE = "reward_models.npz"
 
 
 @dataclass
@@ -120,11 +121,13 @@ def _load_normalization(env: VecEnv, path: Path) -> None:
 
 
 class _Checkpoint(BaseCallback):
-    """Saves the agent and its normalisation every ``every`` steps (a crashed run resumes there)."""
+    """Saves the agent, its normalisation and the reward models it scores with every ``every``
+    steps (a crashed run resumes there, scoring with the same models until new ones arrive)."""
 
     def __init__(self, run_dir: Path, every: int, env: VecEnv) -> None:
         super().__init__()
         self.run_dir, self.every, self.env, self._last = run_dir, every, env, 0
+        self.side: FeedbackSide | None = None
 
     def _on_step(self) -> bool:
         if self.num_timesteps - self._last >= self.every:
@@ -135,6 +138,8 @@ class _Checkpoint(BaseCallback):
     def save(self) -> None:
         self.model.save(self.run_dir / "agent.zip")
         _save_normalization(self.env, self.run_dir / "normalization.npz")
+        if self.side is not None and self.side.last_model is not None:
+            save_model_message(self.side.last_model, self.run_dir / REWARD_MODELS_FILE)
 
 
 def run_learner(config: LearnerConfig) -> RunSummary:
@@ -175,6 +180,9 @@ def run_learner(config: LearnerConfig) -> RunSummary:
     try:
         if learned:
             side = FeedbackSide(config, spec, joint_reward)
+            saver.side = side
+            if checkpoint.is_file() and (run_dir / REWARD_MODELS_FILE).is_file():
+                side.publish(load_model_message(run_dir / REWARD_MODELS_FILE))
             side.start()
             sink.target = side.add_segment
             feedback = FeedbackCallback(side, joint_reward, reward_env)

@@ -93,6 +93,7 @@ def test_a_short_run_asks_every_type_and_learns(first_run: Path) -> None:
     assert {"reward/version", "feedback/asked_items", "rollout/ep_rew_mean", "learner/wait_s"} <= set(header)
     assert list((first_run / "logs").glob("events.out.tfevents.*")), "no TensorBoard log"
     assert (first_run / "agent.zip").is_file()
+    assert (first_run / "reward_models.npz").is_file()  # a resumed run scores with them at once
 
 
 def test_a_resumed_run_does_not_ask_again(first_run: Path, oracle: ServerProcess) -> None:
