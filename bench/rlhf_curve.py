@@ -31,7 +31,7 @@ import numpy as np
 from learner_client.demo import wait_for_oracle
 from learner_client.plots import plot_runs, read_progress
 from oracle_server.cli import server_command
-from oracle_server.demo import _stop
+from oracle_server.demo import stop_server
 from oracle_server.transport import free_port
 from protocol import FeedbackType
 
@@ -83,7 +83,7 @@ def run_config(name: str, seed: int, args: argparse.Namespace) -> dict[str, obje
         result = subprocess.run(command, capture_output=True, text=True, timeout=args.run_timeout)
     finally:
         if server is not None:
-            _stop(server)
+            stop_server(server)
     if result.returncode != 0:
         print(result.stdout[-3000:], result.stderr[-3000:], file=sys.stderr)
         raise RuntimeError(f"{name} seed {seed} exited with {result.returncode}")

@@ -1,8 +1,9 @@
-"""The SB3 callback: tells the planner where training is, and logs what the feedback side did.
+"""The SB3 callback and what the feedback process evaluates with: held-out correlations and
+SAC replay-buffer relabelling.
 
-Nothing here waits on the network or scores candidates: the planner chooses and sends queries
-in its own thread, answers reach the trainer's thread, and the agent scores its steps with
-whatever reward model was published last.
+The callback tells the feedback process where training is, takes in its new reward models, and
+logs its counters. Nothing here waits on the network or scores candidates: that all happens in
+the feedback process, and the agent scores its steps with whatever model arrived last.
 """
 
 from __future__ import annotations

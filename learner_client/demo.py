@@ -24,7 +24,7 @@ from learner_client.plots import plot_runs
 from learner_client.run import run_learner
 from oracle_server.cli import server_command
 from oracle_server.client import FeedbackClient
-from oracle_server.demo import _stop
+from oracle_server.demo import stop_server
 from oracle_server.experts import ExpertFiles
 from oracle_server.training import train_expert
 from oracle_server.transport import free_port, zenoh_config
@@ -86,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("\nbaseline: the same PPO on the true reward")
         true_summary = run_learner(replace(learned, reward=RewardSource.TRUE, run_dir=args.run_dir / "true"))
     finally:
-        stopped = _stop(server)
+        stopped = stop_server(server)
     plot = plot_runs(
         {"learned (6 types)": learned.run_dir, "true reward": args.run_dir / "true"},
         args.run_dir / "learning_curves.png",

@@ -106,8 +106,6 @@ class QueryDispatcher:
         self._failed_items_of: dict[str, int] = {}
         self._order = 0
         self._lock = threading.Lock()
-        self._answerers: dict[FeedbackType, list[str]] = {}
-        self._answerers_at = 0.0
         self._closed = threading.Event()
         self._in_flight: set[str] = set()
         self._workers = [
@@ -180,7 +178,7 @@ class QueryDispatcher:
             return
         attempt_error: str | None = None
         try:
-            answerer = self._pick(query.feedback_type)
+            answerer = self.client.pick(query.feedback_type, timeout=2.0, max_age_s=self.config.answerer_refresh_s)
             if self._closed.is_set():
                 return  # stays pending in the log
             with self._lock:
@@ -189,7 +187,7 @@ class QueryDispatcher:
             reply = self.client.ask(query, answerer, timeout=self.config.timeout_s)
         except (NoAnswererError, TimeoutError) as error:
             attempt_error = f"{type(error).__name__}: {error}"
-            self._answerers_at = 0.0  # look again next time
+            self.client.forget()  # look again next time
         except (ProtocolError, zenoh.ZError) as error:  # type: ignore[misc]
             attempt_error = f"{type(error).__name__}: {error}"
         else:
@@ -220,26 +218,8 @@ class QueryDispatcher:
     def served_types(self) -> set[FeedbackType]:
         """The types some live answerer serves now (answerer discovery is cached for
         ``answerer_refresh_s``; this may ask the network: never call it on the agent's thread)."""
-        self._refresh_answerers()
-        return {t for t, answerers in self._answerers.items() if answerers}
-
-    def _refresh_answerers(self) -> None:
-        now = time.monotonic()
-        if now - self._answerers_at > self.config.answerer_refresh_s:
-            serving: dict[FeedbackType, list[str]] = {}
-            for answerer, status in sorted(self.client.answerers(timeout=2.0).items()):
-                for served in status.feedback_types:
-                    serving.setdefault(served, []).append(answerer)
-            self._answerers, self._answerers_at = serving, now
-
-    def _pick(self, feedback_type: FeedbackType) -> str:
-        self._refresh_answerers()
-        candidates = self._answerers.get(feedback_type, [])
-        if not candidates:
-            raise NoAnswererError(f"no live answerer serves {feedback_type.value} for {self.env_id}")
-        with self._lock:
-            self._order += 1
-            return candidates[self._order % len(candidates)]
+        serving = self.client.serving(timeout=2.0, max_age_s=self.config.answerer_refresh_s)
+        return {t for t, answerers in serving.items() if answerers}
 
     def _accept(self, query: Query, reply: Reply, latency_s: float) -> None:
         with self._lock:

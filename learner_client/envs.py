@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from learner_client.joint_reward import JointReward
-from oracle_server.simulator import Simulator, make_simulator
+from oracle_server.simulator import Simulator, make_simulator, rollout_batch
 from protocol import Segment, SimState, ValidationError
 from protocol.limits import MAX_SEGMENT_STEPS
 
@@ -208,17 +208,11 @@ def random_rollout_from(env_id: str, seed: int = 0) -> Callable[[SimState, int],
     sim = make_simulator(env_id)
     sim.action_space.seed(seed)
 
+    def act(observations: np.ndarray) -> np.ndarray:
+        return np.stack([np.asarray(sim.action_space.sample()) for _ in observations])
+
     def rollout(start: SimState, length: int) -> Segment:
-        obs = sim.restore(start)
-        observations, actions = [], []
-        for _ in range(length):
-            action = np.asarray(sim.action_space.sample())
-            observations.append(obs)
-            actions.append(action)
-            obs, _, terminated, truncated = sim.step(action)
-            if terminated or truncated:
-                break
-        return Segment(np.stack(observations), np.stack(actions), start)
+        return rollout_batch([sim], [start], length, act)[0].to_segment()
 
     return rollout
 

@@ -209,13 +209,22 @@ class FeedbackStore:
 
 
 def read_export(path: Path) -> Iterator[FeedbackRecord]:
-    """The records of an ``export`` file, one by one."""
-    with path.open("rb") as source:
-        for obj in msgpack.Unpacker(source, raw=False, max_buffer_size=64 * 2**20):
-            record = decode(msgpack.packb(obj))
-            if not isinstance(record, FeedbackRecord):
-                raise ValueError(f"{path} holds a {type(record).__name__}, not feedback records")
-            yield record
+    """The records of an ``export`` file, one by one (each message's own bytes, decoded)."""
+    data = path.read_bytes()
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(len(data), 1))
+    unpacker.feed(data)
+    start = 0
+    while start < len(data):
+        try:
+            unpacker.skip()  # only to find where this message ends
+        except msgpack.OutOfData:  # a truncated tail, as the streaming reader before
+            return
+        end = unpacker.tell()
+        record = decode(data[start:end])
+        if not isinstance(record, FeedbackRecord):
+            raise ValueError(f"{path} holds a {type(record).__name__}, not feedback records")
+        yield record
+        start = end
 
 
 def item_count(query: Query) -> int:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+import time
 
 import zenoh
 
@@ -46,6 +47,8 @@ class FeedbackClient:
         self.keys = Keys(namespace)
         self._round_robin = itertools.count()
         self._lock = threading.Lock()
+        self._serving: dict[FeedbackType, list[str]] | None = None
+        self._serving_at = 0.0
 
     def answerers(self, timeout: float = 2.0) -> dict[str, AnswererStatus]:
         """Live answerers of this environment and their status, by answerer id."""
@@ -67,17 +70,37 @@ class FeedbackClient:
                     return message
         return None
 
-    def pick(self, feedback_type: FeedbackType, timeout: float = 2.0) -> str:
-        """An answerer serving ``feedback_type``, round robin over those alive.
+    def serving(self, timeout: float = 2.0, max_age_s: float = 0.0) -> dict[FeedbackType, list[str]]:
+        """The live answerers of each feedback type, sorted; found again once older than ``max_age_s``
+        (0: always), else the last ones found (see ``forget``)."""
+        with self._lock:
+            cached, found_at = self._serving, self._serving_at
+        if cached is not None and time.monotonic() - found_at <= max_age_s:
+            return cached
+        serving: dict[FeedbackType, list[str]] = {}
+        for answerer, status in sorted(self.answerers(timeout).items()):
+            for served in status.feedback_types:
+                serving.setdefault(served, []).append(answerer)
+        with self._lock:
+            self._serving, self._serving_at = serving, time.monotonic()
+        return serving
+
+    def forget(self) -> None:
+        """Drop the answerers ``serving`` found: the next call looks again (after a failure)."""
+        with self._lock:
+            self._serving = None
+
+    def pick(self, feedback_type: FeedbackType, timeout: float = 2.0, max_age_s: float = 0.0) -> str:
+        """An answerer serving ``feedback_type``, round robin over those alive (as ``serving``).
 
         Raises:
             NoAnswererError: none is alive.
         """
-        serving = sorted(a for a, s in self.answerers(timeout).items() if feedback_type in s.feedback_types)
-        if not serving:
+        candidates = self.serving(timeout, max_age_s).get(feedback_type, [])
+        if not candidates:
             raise NoAnswererError(f"no live answerer serves {feedback_type.value} for {self.env_id}")
         with self._lock:
-            return serving[next(self._round_robin) % len(serving)]
+            return candidates[next(self._round_robin) % len(candidates)]
 
     def ask(self, query: Query, answerer: str, timeout: float = 30.0) -> Reply | ErrorReply:
         """Send one query and wait for its reply.

@@ -53,11 +53,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             ["--env", args.env, "--connect", f"tcp/127.0.0.1:{port}", "--answerer", "oracle-demo", "--wait", "300"]
         )
     finally:
-        stopped = _stop(server)
+        stopped = stop_server(server)
     return code if stopped else 1
 
 
-def _stop(server: subprocess.Popen[bytes]) -> bool:
+def stop_server(server: subprocess.Popen[bytes]) -> bool:
     """SIGTERM the server and wait for its clean exit; kill it after 30 s."""
     server.send_signal(signal.SIGTERM)
     try:
