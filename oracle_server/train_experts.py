@@ -58,7 +58,8 @@ def _restore_normalization(venv: VecEnv, checkpoint: Path) -> None:
 def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
     """Train one seed to ``recipe.timesteps`` or the time limit; return its final model."""
     final = run_dir / "final.zip"
-    if final.is_file():
+    previous = _training_record(run_dir)
+    if final.is_file() and not previous.get("stopped_by_time_limit", False):
         print(f"  seed {seed}: done already ({final})")
         return final
     torch.set_num_threads(1)  # 2-5x faster than 2 threads on this machine at these sizes
@@ -93,7 +94,7 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
         json.dumps(
             {
                 "timesteps": int(model.num_timesteps),
-                "wall_s": time.perf_counter() - started,
+                "wall_s": float(previous.get("wall_s", 0.0)) + time.perf_counter() - started,
                 "stopped_by_time_limit": callback.stopped_by_deadline,
             },
             indent=2,
@@ -101,6 +102,12 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
     )
     venv.close()
     return final
+
+
+def _training_record(run_dir: Path) -> dict[str, Any]:
+    """What the last run of this seed wrote (steps, wall time summed over resumes, time-limited)."""
+    path = run_dir / "training.json"
+    return dict(json.loads(path.read_text())) if path.is_file() else {}
 
 
 @dataclass(frozen=True)

@@ -60,3 +60,20 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert model_card(["--dir", str(tmp_path), "--out", str(card)]) == 0
     text = card.read_text()
     assert f"## {TEST_ENV}" in text and "of the paper (target ≥ 80 %)" in text and "Not trained yet" in text
+
+
+@pytest.mark.slow
+def test_a_time_limited_seed_is_continued_not_taken_as_done(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["--env", TEST_ENV, "--seeds", "1", "--keep", "1", "--timesteps", "2048", "--episodes", "1"]
+    base += ["--out", str(tmp_path), "--no-progress"]
+    assert train_experts([*base, "--time-limit", "0.0001"]) == 0
+    record_path = tmp_path / TEST_ENV / "runs" / "seed0" / "training.json"
+    first = json.loads(record_path.read_text())
+    assert first["stopped_by_time_limit"] and first["timesteps"] < 2048
+    capsys.readouterr()
+    assert train_experts(base) == 0
+    out = capsys.readouterr().out
+    assert "done already" not in out and "resuming from" in out
+    second = json.loads(record_path.read_text())
+    assert second["timesteps"] >= 2048 and not second["stopped_by_time_limit"]
+    assert second["wall_s"] > first["wall_s"], "wall time adds up over resumes"
