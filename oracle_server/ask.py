@@ -1,13 +1,15 @@
 """``oracle-ask``: ask a running answerer for feedback by hand, one query of each type.
 
 It plays a few random steps in its own copy of the environment, cuts segments with their
-start-state snapshots, sends one query per type and prints the answers in words.
+start-state snapshots, sends one query per type (or of ``--types``; all at once with
+``--parallel``, as people answer them in any order) and prints the answers in words.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Sequence
@@ -111,7 +113,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--length", type=int, default=50, help="segment length")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--wait", type=float, default=10.0, help="seconds to wait for an answerer to appear")
+    parser.add_argument(
+        "--timeout", type=float, default=30.0, help="seconds to wait for each answer (raise it for people)"
+    )
+    parser.add_argument("--types", default=None, help="comma-separated feedback types to ask (default: all six)")
+    parser.add_argument("--parallel", action="store_true", help="send every query at once")
     args = parser.parse_args(argv)
+    asked = {FeedbackType(t.strip()) for t in args.types.split(",")} if args.types else set(FeedbackType)
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     segments = random_segments(args.env, 2, args.length, args.seed)
     with zenoh.open(zenoh_config("peer", connect=connect)) as session:
@@ -126,12 +134,31 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"oracle-ask: no answerer for {args.env} on {', '.join(connect)}", file=sys.stderr)
                 return 1
             time.sleep(0.5)
-        print(f"asking {answerer} about {args.env} (two random segments of up to {args.length} steps)")
-        for query in one_query_per_type(args.env, segments, f"ask-{uuid.uuid4().hex[:6]}"):
+        print(f"asking {answerer} about {args.env} (two random segments of up to {args.length} steps)", flush=True)
+        queries = [
+            q for q in one_query_per_type(args.env, segments, f"ask-{uuid.uuid4().hex[:6]}") if q.feedback_type in asked
+        ]
+        print_lock = threading.Lock()
+
+        def ask(query: Query) -> None:
             started = time.perf_counter()
-            reply = client.ask(query, answerer)
+            try:
+                words = describe(client.ask(query, answerer, timeout=args.timeout))
+            except TimeoutError as error:
+                words = f"no answer: {error}"
             elapsed = (time.perf_counter() - started) * 1e3
-            print(f"  {query.feedback_type.value:<23} {elapsed:7.1f} ms  {describe(reply)}")
+            with print_lock:
+                print(f"  {query.feedback_type.value:<23} {elapsed:7.1f} ms  {words}", flush=True)
+
+        if args.parallel:
+            threads = [threading.Thread(target=ask, args=(q,)) for q in queries]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+        else:
+            for query in queries:
+                ask(query)
     return 0
 
 

@@ -17,7 +17,7 @@ import zenoh
 
 from oracle_server.config import OracleConfig, ServiceConfig
 from oracle_server.oracle import Oracle
-from oracle_server.service import OracleService
+from oracle_server.service import AnswererService
 from oracle_server.teacher import TeacherConfig
 from oracle_server.transport import zenoh_config
 
@@ -168,7 +168,7 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
     oracle = Oracle.create(oracle_config, service_config.answerer_id)
     try:
         with zenoh.open(zenoh_config(service_config.mode, service_config.listen, service_config.connect)) as session:
-            service = OracleService(oracle, service_config)
+            service = AnswererService(oracle, service_config)
             service.start(session)
             log.info(
                 "ready in %.1f s: %s answers %s as %s on %s",

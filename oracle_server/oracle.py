@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from oracle_server.calibration import CalibrationSet, RatingBins, ReturnWindow, build_calibration_set
-from oracle_server.clusters import StateActionClusters
+from oracle_server.clusters import ClusterModel, StateActionClusters
 from oracle_server.config import OracleConfig
 from oracle_server.experts import ExpertFiles
 from oracle_server.ground_truth import GroundTruthPool, ItemError
@@ -45,6 +45,7 @@ from protocol import (
     RatingReply,
     Reply,
     Segment,
+    SimState,
 )
 
 log = logging.getLogger(__name__)
@@ -150,11 +151,7 @@ class Oracle:
         Raises:
             OracleError: wrong environment, a segment that does not replay, no expert.
         """
-        if query.env_id != self.config.env_id:
-            raise OracleError(
-                ErrorCode.WRONG_ENVIRONMENT,
-                f"this oracle answers for {self.config.env_id!r}, the query is about {query.env_id!r}",
-            )
+        self.check_environment(query)
         handler = self._handlers.get(type(query))
         if handler is None:
             raise OracleError(ErrorCode.UNSUPPORTED_TYPE, f"not a query: {type(query).__name__}")
@@ -165,6 +162,18 @@ class Oracle:
         with self._counts_lock:
             self.counts[query.feedback_type.value] += 1
         return reply
+
+    @property
+    def env_id(self) -> str:
+        return self.config.env_id
+
+    def check_environment(self, query: Query) -> None:
+        """Raise ``OracleError`` (``wrong_environment``) for a query about another environment."""
+        if query.env_id != self.config.env_id:
+            raise OracleError(
+                ErrorCode.WRONG_ENVIRONMENT,
+                f"this oracle answers for {self.config.env_id!r}, the query is about {query.env_id!r}",
+            )
 
     @property
     def feedback_types(self) -> tuple[FeedbackType, ...]:
@@ -181,22 +190,22 @@ class Oracle:
             None if self.teacher.skip(v, bins.skip_threshold) else self.teacher.rating(bins.rating(v), rng)
             for v in values
         ]
-        self._observe(query.segments, rewards, values)
+        self.observe(query.segments, rewards, values)
         return RatingReply(query_id=query.query_id, answerer=self.answerer_id, ratings=tuple(ratings))
 
     def _comparison(self, query: ComparisonQuery) -> ComparisonReply:
         segments = [s for pair in query.pairs for s in pair]
-        rewards = self._replay_pairs(segments)
+        rewards = self.replay_pairs(segments)
         values = np.array([self.teacher.segment_value(r) for r in rewards])
         bins, rng = self.window.bins(), self.teacher.rng(query.query_id)
         preferences = self._prefer_pairs(
             values, self.teacher.perturb(values, bins.low, bins.high, rng), bins.std, bins.skip_threshold, rng
         )
-        self._observe(segments, rewards, values.tolist())
+        self.observe(segments, rewards, values.tolist())
         return ComparisonReply(query_id=query.query_id, answerer=self.answerer_id, preferences=preferences)
 
     def _demonstration(self, query: DemonstrationQuery) -> DemonstrationReply:
-        self._require_experts(FeedbackType.DEMONSTRATION)
+        self.require_experts(FeedbackType.DEMONSTRATION)
         horizons = [query.horizon] * len(query.starts)
         rollouts = self.pool.best_expert_rollouts(query.starts, horizons, self.calibration.gamma)()
         rng = self.teacher.rng(query.query_id)
@@ -205,7 +214,7 @@ class Oracle:
         return DemonstrationReply(query_id=query.query_id, answerer=self.answerer_id, demonstrations=demonstrations)
 
     def _correction(self, query: CorrectionQuery) -> CorrectionReply:
-        self._require_experts(FeedbackType.CORRECTION)
+        self.require_experts(FeedbackType.CORRECTION)
         lengths = [len(s) for s in query.segments]
         # Replay (which also validates the segments) and expert rollouts run side by side.
         replayed = self.pool.replay_segments(query.segments)
@@ -230,7 +239,7 @@ class Oracle:
                 corrections.append(Correction(segment=candidate.to_segment()))
             else:
                 corrections.append(Correction(segment=None))
-        self._observe(query.segments, rewards, original.tolist())
+        self.observe(query.segments, rewards, original.tolist())
         return CorrectionReply(query_id=query.query_id, answerer=self.answerer_id, corrections=tuple(corrections))
 
     def _description(self, query: DescriptionQuery) -> DescriptionReply:
@@ -239,12 +248,12 @@ class Oracle:
         describe, threshold, _ = self._describer(rng)
         descriptions = [describe(s) for s in query.segments]
         items = tuple(None if self.teacher.skip(d.reward, threshold) else d for d in descriptions)
-        self._observe(query.segments, rewards, None)
+        self.observe(query.segments, rewards, None)
         return DescriptionReply(query_id=query.query_id, answerer=self.answerer_id, descriptions=items)
 
     def _descriptive_preference(self, query: DescriptivePreferenceQuery) -> DescriptivePreferenceReply:
         segments = [s for pair in query.pairs for s in pair]
-        rewards = self._replay_pairs(segments)
+        rewards = self.replay_pairs(segments)
         rng = self.teacher.rng(query.query_id)
         describe, threshold, scale = self._describer(rng)
         descriptions = [describe(s) for s in segments]
@@ -255,12 +264,12 @@ class Oracle:
             None if p is None else DescriptivePreference(p, descriptions[2 * i], descriptions[2 * i + 1])
             for i, p in enumerate(preferences)
         )
-        self._observe(segments, rewards, None)
+        self.observe(segments, rewards, None)
         return DescriptivePreferenceReply(query_id=query.query_id, answerer=self.answerer_id, preferences=items)
 
     # --- parts ----------------------------------------------------------------------------------
 
-    def _replay_pairs(self, segments: list[Segment]) -> list[np.ndarray]:
+    def replay_pairs(self, segments: list[Segment]) -> list[np.ndarray]:
         """Replay the flattened segments of pairs; errors name the pair and which of its segments."""
         try:
             return self.pool.replay_segments(segments)()
@@ -301,19 +310,50 @@ class Oracle:
         def describe(segment: Segment) -> Description:
             assignments = self.clusters.assign(segment.observations, segment.actions, model)
             ids = np.unique(assignments)
-            counts = np.maximum(model.counts[ids], 1)[:, None]
-            return Description(
-                assignments=assignments,
-                cluster_ids=ids,
-                mean_observations=(model.sums_obs[ids] / counts).reshape(len(ids), *self.info.obs_shape),
-                mean_actions=(model.sums_act[ids] / counts).reshape(len(ids), *self.info.action_shape),
-                rewards=np.array([judged(int(i)) for i in ids]),
-                sizes=model.counts[ids].astype(np.int64),
-            )
+            return self.description(model, assignments, np.array([judged(int(i)) for i in ids]))
 
         return describe, self.teacher.skip_threshold(populated), float(true_rewards.std())
 
-    def _observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None) -> None:
+    def description(self, model: ClusterModel, assignments: np.ndarray, rewards: np.ndarray) -> Description:
+        """The ``Description`` of pairs with these cluster ``assignments`` under ``model``, the
+        clusters (ascending ids) judged ``rewards`` (by the teacher here, by people elsewhere)."""
+        ids = np.unique(assignments)
+        counts = np.maximum(model.counts[ids], 1)[:, None]
+        return Description(
+            assignments=assignments,
+            cluster_ids=ids,
+            mean_observations=(model.sums_obs[ids] / counts).reshape(len(ids), *self.info.obs_shape),
+            mean_actions=(model.sums_act[ids] / counts).reshape(len(ids), *self.info.action_shape),
+            rewards=np.asarray(rewards, dtype=np.float64),
+            sizes=model.counts[ids].astype(np.int64),
+        )
+
+    def cluster_reward_range(self, model: ClusterModel) -> tuple[float, float]:
+        """Lowest and highest mean reward of the populated clusters of ``model`` (the range judged
+        cluster rewards are bounded to)."""
+        populated = model.mean_rewards()[model.counts > 0]
+        return float(populated.min()), float(populated.max())
+
+    def replay(self, segments: Sequence[Segment]) -> list[np.ndarray]:
+        """True rewards of each segment; ``OracleError`` (naming the item) for one that does not replay."""
+        try:
+            return self.pool.replay_segments(segments)()
+        except ItemError as error:
+            raise OracleError(error.code, str(error)) from None
+
+    def rollouts(self, starts: Sequence[SimState], horizon: int, *, seed: int) -> list[list[Rollout]]:
+        """Per start state: every expert's rollout, then one of random behaviour (for people to
+        choose from; ``OracleError`` for a start that does not restore)."""
+        experts = range(len(self.info.expert_names))
+        futures = [self.pool.submit("expert_rollouts", e, list(starts), horizon) for e in experts]
+        futures.append(self.pool.submit("random_rollouts", list(starts), horizon, seed))
+        try:
+            per_policy = [future.result() for future in futures]
+        except ItemError as error:
+            raise OracleError(error.code, str(error)) from None
+        return [[rollouts[i] for rollouts in per_policy] for i in range(len(starts))]
+
+    def observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None) -> None:
         """Let the rating bins and the k-means buffer follow the segments the oracle was asked about."""
         if values is not None:
             self.window.add(values)
@@ -321,7 +361,7 @@ class Oracle:
         actions = np.concatenate([s.actions for s in segments])
         self.clusters.add(observations, actions, np.concatenate(rewards))
 
-    def _require_experts(self, feedback_type: FeedbackType) -> None:
+    def require_experts(self, feedback_type: FeedbackType) -> None:
         if not self.info.expert_names:
             where = (
                 f"no *.zip checkpoint in {self.config.expert_dir / self.config.env_id}"

@@ -1,4 +1,7 @@
-"""The oracle as a Zenoh service: queryables per feedback type, feedback publication, status.
+"""An answerer as a Zenoh service: queryables per feedback type, feedback publication, status.
+
+The answerer is the simulated oracle (``oracle_server.oracle.Oracle``) or anything else with the
+same four members (``Answerer``), such as the labelling server's people.
 
 Zenoh runs the callbacks of one queryable one at a time, so the callback only admits the query
 (or answers ``overloaded`` when ``max_pending`` are queued) and hands it to a thread pool; the
@@ -15,13 +18,13 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 import zenoh
 
 from oracle_server.config import ServiceConfig
-from oracle_server.oracle import Oracle, OracleError
+from oracle_server.oracle import OracleError
 from oracle_server.transport import MSGPACK
 from protocol import (
     QUERY_TYPES,
@@ -34,6 +37,7 @@ from protocol import (
     Keys,
     ProtocolError,
     Query,
+    Reply,
     ValidationError,
     decode,
     encode,
@@ -71,19 +75,40 @@ class ServiceStats:
             return {"replies": dict(self.replies), "errors": dict(self.errors), "latency": latency}
 
 
-class OracleService:
-    """Serves an ``Oracle`` on a Zenoh session.
+class Answerer(Protocol):
+    """What the service needs of whoever answers: the simulated oracle, or people."""
+
+    @property
+    def env_id(self) -> str: ...
+
+    @property
+    def feedback_types(self) -> tuple[FeedbackType, ...]:
+        """The types it answers now (listed in the status)."""
+        ...
+
+    def answer(self, query: Query) -> Reply:
+        """Answer (this may block a pool thread for as long as the answer takes), or raise
+        ``OracleError`` with the code of the error reply."""
+        ...
+
+    def status(self) -> dict[str, object]:
+        """Numbers and strings for the status key's ``details``."""
+        ...
+
+
+class AnswererService:
+    """Serves an ``Answerer`` on a Zenoh session.
 
     Args:
-        oracle: answers the queries.
+        answerer: answers the queries.
         config: keys, queue bound and threads.
     """
 
-    def __init__(self, oracle: Oracle, config: ServiceConfig) -> None:
-        self.oracle = oracle
+    def __init__(self, answerer: Answerer, config: ServiceConfig) -> None:
+        self.answerer = answerer
         self.config = config
         self.keys = Keys(config.namespace)
-        self.env_id = oracle.config.env_id
+        self.env_id = answerer.env_id
         self.stats = ServiceStats()
         self.started_at = time.time()
         self._threads = ThreadPoolExecutor(max_workers=config.n_threads, thread_name_prefix="answer")
@@ -96,8 +121,8 @@ class OracleService:
         """Declare publishers, queryables, the status key and the liveliness token (last: once it is
         visible, the answerer is ready)."""
         aid = self.config.answerer_id
-        # Every type gets a queryable, so a type the oracle cannot serve (no experts) gets a clear
-        # error reply; the status lists only the types it serves.
+        # Every type gets a queryable, so a type the answerer cannot serve (no experts, not asked of
+        # people) gets a clear error reply; the status lists only the types it serves.
         for feedback_type in FeedbackType:
             self._publishers[feedback_type] = session.declare_publisher(
                 self.keys.feedback(feedback_type), encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK
@@ -152,9 +177,9 @@ class OracleService:
             status = AnswererStatus(
                 answerer=self.config.answerer_id,
                 env_id=self.env_id,
-                feedback_types=self.oracle.feedback_types,
+                feedback_types=self.answerer.feedback_types,
                 started_at=self.started_at,
-                details={**self.oracle.status(), **self.stats.summary(), "pending": self._pending},
+                details={**self.answerer.status(), **self.stats.summary(), "pending": self._pending},
             )
             query.reply(query.key_expr, encode(status), encoding=MSGPACK)
 
@@ -175,7 +200,7 @@ class OracleService:
                 )
             asked = cast(Query, message)
             answer_started = time.perf_counter()
-            reply = self.oracle.answer(asked)
+            reply = self.answerer.answer(asked)
             answer_s = time.perf_counter() - answer_started
             data = encode(reply)
             latency = time.perf_counter() - received
@@ -183,9 +208,7 @@ class OracleService:
             # Free the slot before the asker can see the reply, so its next query finds it free.
             self._release()
             released = True
-            # The attachment (not part of the message) tells askers how long the answer itself took.
-            query.reply(query.key_expr, data, encoding=MSGPACK, attachment=f"answer_s={answer_s:.9f}".encode())
-            query.drop()  # the final reply goes out now, not after the publication below
+            self._send(query, data, answer_s)
         except ProtocolError as error:
             self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
             return
@@ -201,6 +224,17 @@ class OracleService:
             env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
         )
         self._publish(feedback_type, record)
+
+    def _send(self, query: zenoh.Query, data: bytes, answer_s: float) -> None:
+        """Send the final reply. An asker that gave up (a person took longer than its timeout) does
+        not lose the answer: it is published on ``feedback/<type>`` all the same."""
+        try:
+            # The attachment (not part of the message) tells askers how long the answer itself took.
+            query.reply(query.key_expr, data, encoding=MSGPACK, attachment=f"answer_s={answer_s:.9f}".encode())
+        except Exception:  # a query past its timeout: the publication still carries the answer
+            log.warning("could not send a reply (the asker may have timed out); it is still published", exc_info=True)
+        finally:
+            query.drop()  # the final reply goes out now, not after the publication below
 
     def _fail(
         self,

@@ -88,9 +88,9 @@ class MujocoSimulator:
 
     backend = Backend.MUJOCO
 
-    def __init__(self, env_id: str) -> None:
+    def __init__(self, env_id: str, render_size: int | None = None) -> None:
         self.env_id = env_id
-        self.env = gym.make(env_id)
+        self.env = make_env(env_id, render_size=render_size)
         self.env.reset(seed=0)
         self._time_limit = _find_time_limit(self.env)
         self.max_episode_steps = self._time_limit._max_episode_steps if self._time_limit else None
@@ -149,6 +149,10 @@ class MujocoSimulator:
         obs, reward, terminated, truncated, _ = self.env.step(action)
         return np.asarray(obs, dtype=np.float64), float(reward), bool(terminated), bool(truncated)
 
+    def render(self) -> np.ndarray:
+        """The current frame, ``(H, W, 3)`` uint8 (made with ``render_size``)."""
+        return np.asarray(self.env.render(), dtype=np.uint8)
+
     def close(self) -> None:
         self.env.close()
 
@@ -168,9 +172,11 @@ class HighwaySimulator:
 
     backend = Backend.HIGHWAY
 
-    def __init__(self, env_id: str, cache_size: int = 64) -> None:
+    def __init__(self, env_id: str, cache_size: int = 64, render_size: int | None = None) -> None:
         self.env_id = env_id
-        self.env = make_env(env_id)
+        self.env = make_env(env_id, render_size=render_size)
+        if render_size is not None:
+            cache_size = 0  # an env that has rendered holds a pygame surface, which does not deep-copy
         self.action_space = self.env.action_space
         self.observation_space = self.env.observation_space
         self.max_episode_steps: int | None = None  # highway-env ends episodes itself (its "duration")
@@ -221,9 +227,10 @@ class HighwaySimulator:
                 _, _, terminated, truncated, _ = self.env.step(action)
                 if (terminated or truncated) and t < len(history) - 1:
                     raise RestoreError(f"start.action_history: the episode ended after action {t}")
-            self._cache[key] = copy.deepcopy(self.env)
-            if len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
+            if self._cache_size > 0:
+                self._cache[key] = copy.deepcopy(self.env)
+                if len(self._cache) > self._cache_size:
+                    self._cache.popitem(last=False)
         self._seed, self._history = state.reset_seed, list(history)
         observation = self.env.unwrapped.observation_type.observe()  # type: ignore[attr-defined]
         return np.asarray(observation, dtype=np.float64)
@@ -233,6 +240,10 @@ class HighwaySimulator:
         obs, reward, terminated, truncated, _ = self.env.step(discrete)
         self._history.append(discrete)
         return np.asarray(obs, dtype=np.float64), float(reward), bool(terminated), bool(truncated)
+
+    def render(self) -> np.ndarray:
+        """The current frame, ``(H, W, 3)`` uint8 (made with ``render_size``)."""
+        return np.asarray(self.env.render(), dtype=np.uint8)
 
     def close(self) -> None:
         self.env.close()
@@ -257,9 +268,10 @@ class MetaWorldSimulator:
     FRAME = 18
     """Length of one frame in Meta-World v3 observations (hand, gripper, two objects)."""
 
-    def __init__(self, env_id: str) -> None:
+    def __init__(self, env_id: str, render_size: int | None = None) -> None:
         self.env_id = env_id
-        self.env = make_env(env_id, seed=0)  # seed 0: the same task list as every other process
+        # seed 0: the same task list as every other process
+        self.env = make_env(env_id, seed=0, render_size=render_size)
         unwrapped: Any = self.env.unwrapped  # Meta-World's SawyerXYZEnv: its attributes are untyped
         self._unwrapped = unwrapped
         self._frozen_by_default = bool(self._unwrapped._freeze_rand_vec)
@@ -338,6 +350,10 @@ class MetaWorldSimulator:
         self._obs = np.asarray(obs, dtype=np.float64)
         return self._obs, float(reward), bool(terminated), bool(truncated)
 
+    def render(self) -> np.ndarray:
+        """The current frame, ``(H, W, 3)`` uint8 (made with ``render_size``)."""
+        return np.asarray(self.env.render(), dtype=np.uint8)
+
     def close(self) -> None:
         self.env.close()
 
@@ -346,18 +362,18 @@ Simulator = MujocoSimulator | HighwaySimulator | MetaWorldSimulator
 """A simulator with exact restore of a ``SimState``, one class per backend."""
 
 
-def make_simulator(env_id: str) -> Simulator:
-    """Make the simulator for ``env_id``.
+def make_simulator(env_id: str, render_size: int | None = None) -> Simulator:
+    """Make the simulator for ``env_id`` (that renders frames of ``render_size``, if given).
 
     Raises:
         ValueError: an environment the project does not know.
     """
     if env_id in MUJOCO_ENV_IDS:
-        return MujocoSimulator(env_id)
+        return MujocoSimulator(env_id, render_size=render_size)
     if env_id in HIGHWAY_ENV_IDS:
-        return HighwaySimulator(env_id)
+        return HighwaySimulator(env_id, render_size=render_size)
     if env_id in METAWORLD_ENV_IDS:
-        return MetaWorldSimulator(env_id)
+        return MetaWorldSimulator(env_id, render_size=render_size)
     raise ValueError(f"no exact-restore simulator for {env_id!r}; known: {', '.join(ENV_IDS)}")
 
 

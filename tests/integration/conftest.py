@@ -14,6 +14,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -59,6 +60,13 @@ class ServerProcess:
     answerer_id: str
     log_path: Path
     workdir: Path
+    env_id: str = TEST_ENV
+    web_port: int | None = None
+    """The page's port (``labelling-server`` only)."""
+
+    @property
+    def web_url(self) -> str:
+        return f"http://127.0.0.1:{self.web_port}"
 
     @property
     def endpoint(self) -> str:
@@ -89,9 +97,12 @@ def start_server(
         extra=[*SMALL_SERVER, *args],
         interpreter_options=["-X", "faulthandler"],  # SIGABRT on a hang dumps every thread's stack into the log
     )
-    log_path = workdir / "server.log"
-    with log_path.open("wb") as log:
-        process = subprocess.Popen(
+    return ServerProcess(_spawn(command, workdir), port, answerer_id, workdir / "server.log", workdir)
+
+
+def _spawn(command: list[str], workdir: Path) -> subprocess.Popen[bytes]:
+    with (workdir / "server.log").open("wb") as log:
+        return subprocess.Popen(
             command,
             cwd=workdir,
             stdin=subprocess.DEVNULL,
@@ -100,7 +111,56 @@ def start_server(
             start_new_session=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
-    return ServerProcess(process, port, answerer_id, log_path, workdir)
+
+
+def start_labelling_server(
+    workdir: Path,
+    answerer_id: str,
+    *,
+    env_id: str = TEST_ENV,
+    expert_dir: Path | None,
+    args: Sequence[str] = (),
+) -> ServerProcess:
+    """Start ``labelling-server`` on free Zenoh and web ports (not ready yet: see ``wait_ready``)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    port, web_port = free_port(), free_port()
+    command = [
+        sys.executable,
+        "-X",
+        "faulthandler",
+        "-m",
+        "labelling_server.cli",
+        "--env",
+        env_id,
+        "--state-dir",
+        str(workdir / "state"),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--answerer-id",
+        answerer_id,
+        "--port",
+        str(web_port),
+        *SMALL_SERVER,
+        *args,
+    ]
+    if expert_dir is not None:
+        command += ["--expert-dir", str(expert_dir)]
+    process = _spawn(command, workdir)
+    return ServerProcess(process, port, answerer_id, workdir / "server.log", workdir, env_id, web_port)
+
+
+@contextlib.contextmanager
+def running_labelling_server(
+    workdir: Path, answerer_id: str, *, env_id: str = TEST_ENV, expert_dir: Path | None, args: Sequence[str] = ()
+) -> Iterator[ServerProcess]:
+    """A ready labelling server; on exit it is stopped with SIGTERM and must exit with code 0."""
+    server = start_labelling_server(workdir, answerer_id, env_id=env_id, expert_dir=expert_dir, args=args)
+    try:
+        wait_ready(server)
+        yield server
+    finally:
+        code = stop_server(server)
+    assert code == 0, f"labelling-server exited with {code} after SIGTERM:\n{server.log()}"
 
 
 def _listening(port: int) -> bool:
@@ -128,7 +188,7 @@ def wait_ready(server: ServerProcess, timeout: float = READY_TIMEOUT_S) -> p.Ans
         check()
         time.sleep(0.2)
     with open_session(server) as session:
-        client = FeedbackClient(session, TEST_ENV)
+        client = FeedbackClient(session, server.env_id)
         while True:
             check()
             found = client.answerers(timeout=2.0)
