@@ -26,6 +26,7 @@ from labelling_server.board import LabelLog, TaskBoard
 from labelling_server.human import HumanAnswerer
 from labelling_server.render import RenderPool
 from labelling_server.web import create_app
+from oracle_server.cli import parse_types
 from oracle_server.config import OracleConfig, ServiceConfig
 from oracle_server.oracle import Oracle, OracleError
 from oracle_server.service import AnswererService
@@ -83,16 +84,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=1, help="simulator worker processes (replay checks, rollouts)")
     parser.add_argument("--log-level", default="INFO")
     return parser
-
-
-def parse_types(text: str) -> tuple[FeedbackType, ...]:
-    try:
-        types = tuple(FeedbackType(t.strip()) for t in text.split(",") if t.strip())
-    except ValueError as error:
-        raise ValueError(f"--types: {error}; known: {', '.join(t.value for t in FeedbackType)}") from None
-    if not types:
-        raise ValueError("--types: name at least one feedback type")
-    return types
 
 
 def _is_loopback(host: str) -> bool:

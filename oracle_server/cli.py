@@ -20,6 +20,7 @@ from oracle_server.oracle import Oracle
 from oracle_server.service import AnswererService
 from oracle_server.teacher import TeacherConfig
 from oracle_server.transport import zenoh_config
+from protocol import FeedbackType
 
 log = logging.getLogger("oracle_server")
 
@@ -38,6 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--env", required=True, help="environment id, e.g. Walker2d-v5")
+    parser.add_argument(
+        "--types",
+        default=",".join(t.value for t in FeedbackType),
+        help="comma-separated feedback types it answers (others: unsupported_type, e.g. left to people)",
+    )
     parser.add_argument(
         "--expert-dir",
         type=Path,
@@ -127,6 +133,17 @@ def server_command(
     return [*command, *extra]
 
 
+def parse_types(text: str) -> tuple[FeedbackType, ...]:
+    """``rating,comparison`` as feedback types (ValueError naming the known ones)."""
+    try:
+        types = tuple(FeedbackType(t.strip()) for t in text.split(",") if t.strip())
+    except ValueError as error:
+        raise ValueError(f"--types: {error}; known: {', '.join(t.value for t in FeedbackType)}") from None
+    if not types:
+        raise ValueError("--types: name at least one feedback type")
+    return types
+
+
 def configs_from_args(args: argparse.Namespace) -> tuple[OracleConfig, ServiceConfig]:
     teacher = TeacherConfig(
         beta=args.beta,
@@ -139,6 +156,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[OracleConfig, ServiceCo
     )
     oracle = OracleConfig(
         env_id=args.env,
+        feedback_types=parse_types(args.types),
         expert_dir=args.expert_dir,
         state_dir=args.state_dir,
         teacher=teacher,

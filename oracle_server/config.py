@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from oracle_server.teacher import TeacherConfig
-from protocol import DEFAULT_NAMESPACE
+from protocol import DEFAULT_NAMESPACE, FeedbackType
 
 
 @dataclass(frozen=True)
@@ -21,6 +21,8 @@ class OracleConfig:
     """Where calibration, rating window and clusters persist (per environment below it)."""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     """The simulated teacher's noise and irrationalities."""
+    feedback_types: tuple[FeedbackType, ...] = tuple(FeedbackType)
+    """The types it answers; the others get ``unsupported_type`` (people may answer them elsewhere)."""
     n_workers: int = 2
     """Worker processes stepping simulators and experts (0: inline, in the serving process)."""
     segment_length: int = 50

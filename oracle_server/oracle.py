@@ -152,6 +152,12 @@ class Oracle:
             OracleError: wrong environment, a segment that does not replay, no expert.
         """
         self.check_environment(query)
+        if query.feedback_type not in self.config.feedback_types:
+            raise OracleError(
+                ErrorCode.UNSUPPORTED_TYPE,
+                f"this oracle answers {', '.join(t.value for t in self.config.feedback_types)} (--types); "
+                f"send {query.feedback_type.value} queries to another answerer",
+            )
         handler = self._handlers.get(type(query))
         if handler is None:
             raise OracleError(ErrorCode.UNSUPPORTED_TYPE, f"not a query: {type(query).__name__}")
@@ -177,10 +183,9 @@ class Oracle:
 
     @property
     def feedback_types(self) -> tuple[FeedbackType, ...]:
-        """The types it can answer: all six with experts, the four that need none without."""
-        if self.info.expert_names:
-            return tuple(FeedbackType)
-        return tuple(t for t in FeedbackType if t not in (FeedbackType.DEMONSTRATION, FeedbackType.CORRECTION))
+        """The types it answers: those configured, less demonstrations and corrections without experts."""
+        needs_experts = (FeedbackType.DEMONSTRATION, FeedbackType.CORRECTION)
+        return tuple(t for t in self.config.feedback_types if t not in needs_experts or self.info.expert_names)
 
     def _rating(self, query: RatingQuery) -> RatingReply:
         rewards = self.pool.replay_segments(query.segments)()

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering (labelling tests), set before mujoco is imported
+
 from pathlib import Path
 
 import pytest

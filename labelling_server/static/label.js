@@ -115,6 +115,8 @@ function buttons(choices) {
   return row;
 }
 
+function steps(n) { return n === 1 ? "1 step" : `${n} steps`; }
+
 function keyName(key) {
   return { ArrowLeft: "←", ArrowRight: "→", ArrowUp: "↑", ArrowDown: "↓", " ": "space", Enter: "Enter" }[key] || key;
 }
@@ -208,7 +210,7 @@ function driveView(item, correcting) {
 function regionPanel(region, label) {
   const panel = el("div", { class: "panel" }, clipPlayer(region, label));
   for (const c of region.clusters) {
-    panel.appendChild(el("div", { class: "cluster" }, el("div", { text: `cluster ${c.cluster_id}: ${c.steps.length} steps here` }), thumbnails(region.clip, c.steps, 40, 6)));
+    panel.appendChild(el("div", { class: "cluster" }, el("div", { text: `cluster ${c.cluster_id}: ${steps(c.steps.length)} here` }), thumbnails(region.clip, c.steps, 40, 6)));
   }
   return panel;
 }
@@ -229,7 +231,7 @@ function regionView(item) {
     const scoreButtons = el("div", { class: "scores" });
     for (let s = 1; s <= 10; s++) scoreButtons.appendChild(el("button", { text: String(s), "data-score": String(s), onclick: () => score(i, s) }));
     const row = el("div", { class: "cluster", "data-cluster": String(c.cluster_id) },
-      el("div", { text: `cluster ${c.cluster_id}`, style: "width:90px" }, el("br"), el("span", { class: "hint", text: `${c.steps.length} steps here, ${c.size} in all` })),
+      el("div", { text: `cluster ${c.cluster_id}`, style: "width:90px" }, el("br"), el("span", { class: "hint", text: `${steps(c.steps.length)} here, ${c.size} in all` })),
       thumbnails(item.clip, c.steps), scoreButtons);
     row.addEventListener("click", () => setFocus(i));
     rows.push(row);

@@ -20,7 +20,8 @@ async function refresh() {
   document.getElementById("queue").hidden = false;
   document.getElementById("env").textContent = q.env_id;
   document.getElementById("who").textContent = "logged in as " + q.me;
-  document.getElementById("mine").textContent = "You answered " + q.mine + " items.";
+  const people = Object.entries(q.answered_by).map(([who, n]) => `${who} ${n}`).join(", ");
+  document.getElementById("mine").textContent = `You answered ${q.mine} items.` + (people ? ` By person: ${people}.` : "");
   const links = document.getElementById("type-links");
   if (!links.childElementCount) {
     for (const t of q.types) {

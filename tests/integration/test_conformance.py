@@ -155,6 +155,7 @@ def test_every_type_gets_a_reply_of_the_same_form(answerer: Answerer, segments: 
 def test_a_query_sent_again_gets_the_same_reply(answerer: Answerer, segments: list[p.Segment]) -> None:
     """An asker that lost a reply re-sends the query under its id and gets the same answer (the oracle's
     noise is seeded by the id; people are not asked again)."""
+
     def answered() -> object:
         status = answerer.client.status(answerer.aid)
         assert status is not None
