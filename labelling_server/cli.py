@@ -28,6 +28,7 @@ from labelling_server.render import RenderPool
 from labelling_server.web import create_app
 from oracle_server.cli import parse_types
 from oracle_server.config import OracleConfig, ServiceConfig
+from oracle_server.experts import SHIPPED_EXPERT_DIR
 from oracle_server.oracle import Oracle, OracleError
 from oracle_server.service import AnswererService
 from oracle_server.transport import zenoh_config
@@ -54,10 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--expert-dir",
         type=Path,
-        default=None,
-        help="<env>/*.zip experts (continuous control: "
-        "the behaviours people choose demonstrations and corrections from)",
+        default=SHIPPED_EXPERT_DIR,
+        help="<env>/ experts (continuous control: the behaviours people choose demonstrations and corrections "
+        "from; default: the shipped ones)",
     )
+    parser.add_argument("--no-experts", action="store_true", help="load no experts")
     parser.add_argument(
         "--state-dir", type=Path, default=Path("labelling_state"), help="calibration, clusters, answer log"
     )
@@ -102,7 +104,7 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> None:
     answerer_id = args.answerer_id or f"labelling-{uuid.uuid4().hex[:8]}"
     config = OracleConfig(
         env_id=args.env,
-        expert_dir=args.expert_dir,
+        expert_dir=None if args.no_experts else args.expert_dir,
         state_dir=args.state_dir,
         n_workers=args.workers,
         calibration_steps=args.calibration_steps,

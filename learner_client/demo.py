@@ -1,7 +1,7 @@
 """``learner-demo``: the whole system on Walker2d-v5, end to end, in a few minutes.
 
-1. Experts: the ones in ``--expert-dir``; without any, a small PPO expert is trained first
-   (a few minutes, with a progress bar).
+1. Experts: ``--expert-dir``, else the shipped ones of the environment; without any, a small
+   PPO expert is trained into ``demo_experts/`` first (a few minutes, with a progress bar).
 2. ``oracle-server --env Walker2d-v5`` starts as its own process on a free loopback port.
 3. ``learner-client`` trains PPO against reward models learned from the six feedback types
    it asks the oracle for (uncertainty-driven type choice, a small budget).
@@ -25,7 +25,7 @@ from learner_client.run import run_learner
 from oracle_server.cli import server_command
 from oracle_server.client import FeedbackClient
 from oracle_server.demo import stop_server
-from oracle_server.experts import ExpertFiles
+from oracle_server.experts import ExpertFiles, demo_expert_dir
 from oracle_server.training import train_expert
 from oracle_server.transport import free_port, zenoh_config
 
@@ -46,13 +46,19 @@ def wait_for_oracle(endpoint: str, env_id: str, timeout_s: float = 300.0) -> Non
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="learner-demo", description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Walker2d-v5")
-    parser.add_argument("--expert-dir", type=Path, default=Path("demo_experts"))
+    parser.add_argument(
+        "--expert-dir",
+        type=Path,
+        default=None,
+        help="default: the shipped experts, else demo_experts/ (trained if empty)",
+    )
     parser.add_argument("--train-steps", type=int, default=200_000, help="PPO steps of a demo expert, if needed")
     parser.add_argument("--timesteps", type=int, default=60_000)
     parser.add_argument("--budget", type=int, default=300, help="feedback items")
     parser.add_argument("--run-dir", type=Path, default=Path("runs/demo"))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    args.expert_dir = demo_expert_dir(args.env, args.expert_dir)
 
     if not ExpertFiles.find(args.expert_dir, args.env).experts:
         print(

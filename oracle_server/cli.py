@@ -16,6 +16,7 @@ from pathlib import Path
 import zenoh
 
 from oracle_server.config import OracleConfig, ServiceConfig
+from oracle_server.experts import SHIPPED_EXPERT_DIR
 from oracle_server.oracle import Oracle
 from oracle_server.service import AnswererService
 from oracle_server.teacher import TeacherConfig
@@ -47,9 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--expert-dir",
         type=Path,
-        default=None,
-        help="directory with <env>/*.zip expert checkpoints (without: no demonstrations/corrections)",
+        default=SHIPPED_EXPERT_DIR,
+        help="directory with <env>/*.zip or *.policy.npz experts (default: the ones shipped in the package)",
     )
+    parser.add_argument("--no-experts", action="store_true", help="load no experts (no demonstrations or corrections)")
     parser.add_argument(
         "--state-dir",
         type=Path,
@@ -128,8 +130,7 @@ def server_command(
         "--answerer-id",
         answerer_id,
     ]
-    if expert_dir is not None:
-        command += ["--expert-dir", str(expert_dir)]
+    command += ["--no-experts"] if expert_dir is None else ["--expert-dir", str(expert_dir)]
     return [*command, *extra]
 
 
@@ -157,7 +158,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[OracleConfig, ServiceCo
     oracle = OracleConfig(
         env_id=args.env,
         feedback_types=parse_types(args.types),
-        expert_dir=args.expert_dir,
+        expert_dir=None if args.no_experts else args.expert_dir,
         state_dir=args.state_dir,
         teacher=teacher,
         n_workers=args.workers,

@@ -1,8 +1,8 @@
 """``oracle-demo``: the oracle on Walker2d-v5 answering one query of each type, end to end.
 
-Without shipped experts (they come with the experts-and-environments issue) it first trains a
-small PPO expert with checkpoints (a few minutes, with a progress bar), unless one is already in
-``--expert-dir``. Then it starts ``oracle-server`` as its own process on a free loopback port,
+It uses the shipped experts of the environment; without any, it first trains a small PPO expert
+with checkpoints into ``demo_experts/`` (a few minutes, with a progress bar), unless one is
+already there or in ``--expert-dir``. Then it starts ``oracle-server`` as its own process on a free loopback port,
 asks it one query of each of the six types with ``oracle-ask``, and shuts it down.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 from oracle_server import ask
 from oracle_server.cli import server_command
-from oracle_server.experts import ExpertFiles
+from oracle_server.experts import ExpertFiles, demo_expert_dir
 from oracle_server.training import train_expert
 from oracle_server.transport import free_port
 
@@ -26,15 +26,21 @@ from oracle_server.transport import free_port
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="oracle-demo", description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Walker2d-v5")
-    parser.add_argument("--expert-dir", type=Path, default=Path("demo_experts"))
+    parser.add_argument(
+        "--expert-dir",
+        type=Path,
+        default=None,
+        help="default: the shipped experts, else demo_experts/ (trained if empty)",
+    )
     parser.add_argument("--state-dir", type=Path, default=Path("oracle_state"))
     parser.add_argument("--train-steps", type=int, default=200_000, help="PPO steps of the demo expert")
     args = parser.parse_args(argv)
+    args.expert_dir = demo_expert_dir(args.env, args.expert_dir)
 
     if not ExpertFiles.find(args.expert_dir, args.env).experts:
         print(
             f"No expert for {args.env} in {args.expert_dir}: training a small PPO expert "
-            f"({args.train_steps:,} steps, a few minutes on two cores). Shipped experts come later."
+            f"({args.train_steps:,} steps, a few minutes on two cores)."
         )
         started = time.perf_counter()
         path = train_expert(

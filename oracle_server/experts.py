@@ -1,10 +1,13 @@
-"""The expert ensemble: SB3 checkpoints (PPO or SAC) with their observation normalisation.
+"""The expert ensemble: SB3 checkpoints (PPO or SAC) with their observation normalisation, or the
+same policies as plain arrays (``.policy.npz``, see ``oracle_server.policy_file``).
 
 Layout of an expert directory, per environment::
 
     <expert_dir>/<env_id>/<name>.zip              experts (demonstrations, corrections, calibration)
     <expert_dir>/<env_id>/<name>.obs_norm.npz     optional: mean, var, clip_obs, epsilon
     <expert_dir>/<env_id>/checkpoints/<name>.zip  optional: checkpoints of rising quality (calibration)
+    <expert_dir>/<env_id>/<name>.policy.npz       an expert as arrays, normalisation inside (and so
+                                                  in checkpoints/): what the project ships
 
 Normalisation is stored as a plain ``.npz`` (loaded with ``allow_pickle=False``) instead of SB3's
 pickled ``VecNormalize``. Expert ``.zip`` files are local, trusted files in SB3's standard format.
@@ -15,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +27,9 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
+
+SHIPPED_EXPERT_DIR = Path(__file__).parent / "shipped_experts"
+"""The experts the project trained and ships (``oracle-ship-experts``): the oracle's default."""
 
 
 class ExpertLoadError(ValueError):
@@ -86,30 +93,41 @@ class Expert:
     path: Path
     algorithm: str
     gamma: float
-    model: BaseAlgorithm
+    policy: Callable[[np.ndarray], np.ndarray]
+    """Deterministic actions of normalised observations (an SB3 model's ``predict``, or arrays')."""
     normalization: ObsNormalization | None
 
     def act(self, observations: np.ndarray) -> np.ndarray:
         """Deterministic actions for a batch of raw observations ``(B, *obs_shape)``."""
         obs = observations if self.normalization is None else self.normalization(observations)
-        actions, _ = self.model.predict(obs.astype(np.float32), deterministic=True)
-        return np.asarray(actions)
+        return np.asarray(self.policy(obs.astype(np.float32)))
+
+
+def expert_name(path: Path) -> str:
+    """``ppo_seed0`` of ``ppo_seed0.zip`` or ``ppo_seed0.policy.npz``."""
+    return path.name.removesuffix(".zip").removesuffix(".policy.npz")
 
 
 def load_expert(path: Path) -> Expert:
     """Load one checkpoint (and its normalisation, if present) on the CPU."""
     if not path.is_file():
         raise ExpertLoadError(f"{path}: no such expert file")
+    if path.name.endswith(".policy.npz"):
+        from oracle_server.policy_file import PolicyFile  # it imports this module
+
+        arrays = PolicyFile.load(path)
+        # Its normalisation is applied inside its own act: the Expert's stays None.
+        return Expert(expert_name(path), path, arrays.algorithm, arrays.gamma, arrays.act, None)
     algorithm = detect_algorithm(path)
     model = ALGORITHMS[algorithm].load(path, device="cpu")
     norm_path = normalization_path(path)
     normalization = ObsNormalization.load(norm_path) if norm_path.is_file() else None
     return Expert(
-        name=path.name.removesuffix(".zip"),
+        name=expert_name(path),
         path=path,
         algorithm=algorithm,
         gamma=float(model.gamma),  # type: ignore[attr-defined]
-        model=model,
+        policy=lambda obs: model.predict(obs, deterministic=True)[0],
         normalization=normalization,
     )
 
@@ -127,8 +145,8 @@ class ExpertFiles:
             return cls((), ())
         env_dir = expert_dir / env_id
         return cls(
-            experts=tuple(sorted(env_dir.glob("*.zip"))),
-            checkpoints=tuple(sorted((env_dir / "checkpoints").glob("*.zip"))),
+            experts=_policies(env_dir),
+            checkpoints=_policies(env_dir / "checkpoints"),
         )
 
     def fingerprint(self) -> str:
@@ -140,3 +158,19 @@ class ExpertFiles:
             with path.open("rb") as file:
                 digest.update(hashlib.sha256(file.read()).digest())
         return digest.hexdigest()[:16]
+
+
+def _policies(directory: Path) -> tuple[Path, ...]:
+    """The SB3 zips and policy files of a directory, sorted (a name in both formats: the zip)."""
+    zips = sorted(directory.glob("*.zip"))
+    names = {expert_name(p) for p in zips}
+    arrays = [p for p in sorted(directory.glob("*.policy.npz")) if expert_name(p) not in names]
+    return tuple(sorted([*zips, *arrays]))
+
+
+def demo_expert_dir(env_id: str, given: Path | None) -> Path:
+    """Where the demos take experts from: ``given``, else the shipped ones of ``env_id``, else
+    ``demo_experts/`` (where the demos train a small expert if it has none)."""
+    if given is not None:
+        return given
+    return SHIPPED_EXPERT_DIR if ExpertFiles.find(SHIPPED_EXPERT_DIR, env_id).experts else Path("demo_experts")

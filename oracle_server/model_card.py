@@ -1,6 +1,6 @@
 """``oracle-model-card``: the experts' model card, generated from ``oracle-train-experts`` records.
 
-Reads ``<dir>/<env>/evaluation.json`` for every environment trained so far and writes one
+Reads ``<dir>/<env>/evaluation.json`` (by default the shipped experts') for every environment and writes one
 Markdown table per environment: algorithm, steps, wall time, seeds, each expert's evaluation
 return (mean ± std over episodes; success rate for Meta-World), and the paper's expert scores
 (appendix B) beside them.
@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from oracle_server.expert_recipes import load_recipes
+from oracle_server.experts import SHIPPED_EXPERT_DIR
 
 
 def _env_section(record: dict[str, Any]) -> list[str]:
@@ -54,7 +55,9 @@ def _env_section(record: dict[str, Any]) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="oracle-model-card", description=__doc__.splitlines()[0])
-    parser.add_argument("--dir", type=Path, default=Path("expert_training"), help="oracle-train-experts --out")
+    parser.add_argument(
+        "--dir", type=Path, default=SHIPPED_EXPERT_DIR, help="the shipped experts, or an oracle-train-experts --out"
+    )
     parser.add_argument("--out", type=Path, default=Path("docs/experts.md"))
     args = parser.parse_args(argv)
     records = [json.loads(p.read_text()) for p in sorted(args.dir.glob("*/evaluation.json"))]

@@ -369,14 +369,14 @@ class Oracle:
     def require_experts(self, feedback_type: FeedbackType) -> None:
         if not self.info.expert_names:
             where = (
-                f"no *.zip checkpoint in {self.config.expert_dir / self.config.env_id}"
+                f"no *.zip or *.policy.npz expert in {self.config.expert_dir / self.config.env_id}"
                 if self.config.expert_dir
-                else "no --expert-dir was given"
+                else "it was started with --no-experts"
             )
             raise OracleError(
                 ErrorCode.NO_EXPERT_AVAILABLE,
                 f"{feedback_type.value} needs expert policies and none are loaded for {self.config.env_id}: "
-                f"{where}. Train one (oracle-demo trains a small one) or pass --expert-dir.",
+                f"{where}. Train them (oracle-train-experts; oracle-demo trains a small one) or pass --expert-dir.",
             )
 
     def _with_mistakes(self, rollouts: list[Rollout], horizon: int, rng: np.random.Generator) -> list[Rollout]:

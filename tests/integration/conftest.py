@@ -143,8 +143,7 @@ def start_labelling_server(
         *SMALL_SERVER,
         *args,
     ]
-    if expert_dir is not None:
-        command += ["--expert-dir", str(expert_dir)]
+    command += ["--no-experts"] if expert_dir is None else ["--expert-dir", str(expert_dir)]
     process = _spawn(command, workdir)
     return ServerProcess(process, port, answerer_id, workdir / "server.log", workdir, env_id, web_port)
 

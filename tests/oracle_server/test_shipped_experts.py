@@ -1,0 +1,79 @@
+"""The experts shipped in the package: found by default, and per environment the oracle corrects
+bad behaviour with better behaviour and demonstrates from the given state."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oracle_server.ask import random_segments
+from oracle_server.cli import build_parser, configs_from_args
+from oracle_server.config import OracleConfig
+from oracle_server.envs import ENV_IDS
+from oracle_server.experts import SHIPPED_EXPERT_DIR, ExpertFiles, demo_expert_dir
+from oracle_server.ground_truth import discounted_return
+from oracle_server.oracle import Oracle
+from oracle_server.simulator import make_simulator, replay
+from protocol import CorrectionQuery, CorrectionReply, DemonstrationQuery, DemonstrationReply
+
+SHIPPED = [env for env in ENV_IDS if ExpertFiles.find(SHIPPED_EXPERT_DIR, env).experts]
+
+
+def test_the_oracle_takes_the_shipped_experts_by_default() -> None:
+    oracle, _ = configs_from_args(build_parser().parse_args(["--env", "Hopper-v5"]))
+    assert oracle.expert_dir == SHIPPED_EXPERT_DIR
+    none, _ = configs_from_args(build_parser().parse_args(["--env", "Hopper-v5", "--no-experts"]))
+    assert none.expert_dir is None
+    assert demo_expert_dir("Hopper-v5", None) == SHIPPED_EXPERT_DIR
+    assert demo_expert_dir("Hopper-v5", Path("mine")) == Path("mine")
+
+
+def test_every_shipped_environment_has_experts_checkpoints_and_a_record() -> None:
+    assert "Hopper-v5" in SHIPPED
+    for env in SHIPPED:
+        files = ExpertFiles.find(SHIPPED_EXPERT_DIR, env)
+        assert all(p.name.endswith(".policy.npz") for p in (*files.experts, *files.checkpoints)), "arrays only"
+        assert files.checkpoints, f"{env}: checkpoints of rising quality for the calibration set"
+        assert (SHIPPED_EXPERT_DIR / env / "evaluation.json").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", SHIPPED)
+def test_a_correction_beats_the_segment_and_a_demonstration_starts_where_asked(env_id: str, tmp_path: Path) -> None:
+    config = OracleConfig(
+        env_id=env_id,
+        expert_dir=SHIPPED_EXPERT_DIR,
+        state_dir=tmp_path,
+        n_workers=0,
+        n_clusters=20,
+        calibration_steps=300,
+        calibration_segments=10,
+    )
+    oracle = Oracle.create(config, "shipped")
+    sim = make_simulator(env_id)
+    try:
+        segments = random_segments(env_id, 3, 30, seed=1)
+        gamma = oracle.calibration.gamma
+        corrections = oracle.answer(CorrectionQuery("c", env_id, segments=tuple(segments)))
+        assert isinstance(corrections, CorrectionReply)
+        better = 0
+        for segment, correction in zip(segments, corrections.corrections, strict=True):
+            assert correction is not None
+            if correction.segment is None:
+                continue
+            assert len(correction.segment) <= len(segment)
+            original = discounted_return(replay(sim, segment, rtol=1e-5, atol=1e-5), gamma)
+            corrected = discounted_return(replay(sim, correction.segment, rtol=1e-5, atol=1e-5), gamma)
+            assert corrected > original, "a correction is returned only when it beats the segment"
+            better += 1
+        assert better >= 1, "the experts beat at least one random segment"
+        demos = oracle.answer(DemonstrationQuery("d", env_id, starts=(segments[0].start,), horizon=20))
+        assert isinstance(demos, DemonstrationReply) and demos.demonstrations[0] is not None
+        demo = demos.demonstrations[0]
+        assert np.array_equal(demo.start.physics, segments[0].start.physics)  # type: ignore[arg-type]
+        replay(sim, demo, rtol=1e-5, atol=1e-5)  # it starts from the given state and replays exactly
+    finally:
+        sim.close()
+        oracle.close()
