@@ -12,10 +12,11 @@ close the session, stop the workers.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol, cast
@@ -46,6 +47,9 @@ from protocol.codec import peek_query_id
 from protocol.messages import check_id
 
 log = logging.getLogger(__name__)
+
+PUBLISHED_MEMORY = 4096
+"""Recent replies remembered so that one sent again is not published twice."""
 
 
 class ServiceStats:
@@ -116,6 +120,10 @@ class AnswererService:
         self._pending_lock = threading.Lock()
         self._entities: list[Any] = []
         self._publishers: dict[FeedbackType, zenoh.Publisher] = {}
+        # Replies published lately: a query sent again (its asker lost the reply) gets the same
+        # reply again, which is not published twice.
+        self._published: OrderedDict[tuple[str, str, bytes], None] = OrderedDict()
+        self._published_lock = threading.Lock()
 
     def start(self, session: zenoh.Session) -> None:
         """Declare publishers, queryables, the status key and the liveliness token (last: once it is
@@ -209,6 +217,7 @@ class AnswererService:
             self._release()
             released = True
             self._send(query, data, answer_s)
+            first_time = self._first_publication(feedback_type, asked.query_id, data)
         except ProtocolError as error:
             self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
             return
@@ -220,10 +229,22 @@ class AnswererService:
             text = f"internal error ({type(error).__name__}: {error}); logged by the oracle"
             self._fail(query, query_id, feedback_type, ErrorCode.INTERNAL, text, received, released)
             return
+        if not first_time:
+            return
         record = FeedbackRecord(
             env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
         )
         self._publish(feedback_type, record)
+
+    def _first_publication(self, feedback_type: FeedbackType, query_id: str, reply: bytes) -> bool:
+        key = (feedback_type.value, query_id, hashlib.sha1(reply).digest())
+        with self._published_lock:
+            if key in self._published:
+                return False
+            self._published[key] = None
+            while len(self._published) > PUBLISHED_MEMORY:
+                self._published.popitem(last=False)
+            return True
 
     def _send(self, query: zenoh.Query, data: bytes, answer_s: float) -> None:
         """Send the final reply. An asker that gave up (a person took longer than its timeout) does

@@ -168,6 +168,9 @@ def test_a_query_sent_again_gets_the_same_reply(answerer: Answerer, segments: li
     assert isinstance(first, p.RatingReply) and first == second
     if answerer.person is not None:
         assert answered() == before, "nobody was asked again"
+    time.sleep(0.5)
+    published = [r for r in answerer.records if r.query.query_id == query.query_id]
+    assert len(published) == 1, "published once"
 
 
 @pytest.mark.parametrize("case", CASES, ids=lambda case: case.name)
