@@ -72,7 +72,8 @@ class RunSummary:
         if self.reward == RewardSource.LEARNED:
             per_type = ", ".join(f"{t} {n}" for t, n in self.feedback.items())
             lines.append(
-                f"  feedback items: {per_type} ({self.asked_items} asked, {self.failed_queries} queries failed)"
+                f"  training items: {per_type} (a description gives one per cluster; {self.asked_items} feedback "
+                f"items asked, {self.failed_queries} queries failed)"
             )
             corr = self.reward_correlation
             if corr:
