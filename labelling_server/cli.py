@@ -37,6 +37,8 @@ from protocol import DEFAULT_NAMESPACE, ErrorCode, FeedbackType
 log = logging.getLogger("labelling_server")
 
 EXIT_OK, EXIT_BAD_ARGUMENTS, EXIT_STARTUP_FAILED = 0, 2, 3
+DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
+"""Beside the oracle's default 7447, so both run on one machine with their defaults."""
 STOP_POLL_S = 0.2
 
 
@@ -78,7 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     network.add_argument("--namespace", default=DEFAULT_NAMESPACE)
     network.add_argument("--answerer-id", default=None, help="default: labelling-<random>")
     network.add_argument("--mode", default="peer", choices=["peer", "client", "router"])
-    network.add_argument("--listen", action="append", default=None, help="zenoh endpoint (default: none)")
+    network.add_argument(
+        "--listen", action="append", default=None, help="zenoh endpoint (repeatable; default tcp/127.0.0.1:7448)"
+    )
     network.add_argument(
         "--connect", action="append", default=[], help="zenoh endpoint to connect to, e.g. the oracle's or a router's"
     )
@@ -115,7 +119,7 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> None:
         answerer_id=answerer_id,
         namespace=args.namespace,
         mode=args.mode,
-        listen=tuple(args.listen or ()),
+        listen=tuple(args.listen) if args.listen is not None else (DEFAULT_LISTEN,),
         connect=tuple(args.connect),
         max_pending=args.max_pending,
         n_threads=args.max_pending,  # each waiting query holds a thread until people answer it
