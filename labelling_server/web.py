@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import math
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,8 @@ from protocol import FeedbackType
 STATIC = Path(__file__).parent / "static"
 RENDER_WAIT_S = 120.0
 """Longest a page waits for a clip to render."""
+MAX_BODY_BYTES = 64 * 1024
+"""Largest request body (every answer is a few hundred bytes)."""
 
 
 class Login(BaseModel):
@@ -58,6 +61,16 @@ def create_app(answerer: HumanAnswerer, board: TaskBoard, token: str | None = No
     """The app for one labelling server (``token``: required of every person when set)."""
     app = FastAPI(title="labelling-server", docs_url=None, redoc_url=None)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.middleware("http")
+    async def bounded_bodies(request: Request, call_next: Any) -> Response:
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > MAX_BODY_BYTES):
+            return JSONResponse({"detail": f"request bodies are at most {MAX_BODY_BYTES} bytes"}, status_code=413)
+        if length is None and request.method == "POST" and request.headers.get("transfer-encoding"):
+            return JSONResponse({"detail": "send a Content-Length"}, status_code=411)
+        response: Response = await call_next(request)
+        return response
 
     @app.exception_handler(BoardError)
     async def board_error(request: Request, error: BoardError) -> JSONResponse:
@@ -118,7 +131,9 @@ def create_app(answerer: HumanAnswerer, board: TaskBoard, token: str | None = No
     async def answer_item(task_id: str, index: int, body: Answer, me: str = Depends(person)) -> dict[str, Any]:
         task = board.get(task_id, me)
         value = answerer.check_answer(task, index, body.answer)
-        seconds = body.client_seconds if body.client_seconds is None or body.client_seconds >= 0 else None
+        seconds = body.client_seconds
+        if seconds is not None and not (math.isfinite(seconds) and seconds >= 0):
+            seconds = None  # a page's clock gave nonsense: keep the server's own measure only
         done = board.answer(task_id, me, index, value, seconds)
         return {"done": done, "next_item": None if done else task.next_item}
 

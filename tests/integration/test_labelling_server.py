@@ -94,7 +94,12 @@ def test_the_page_needs_a_name_and_the_token(server: ServerProcess) -> None:
     assert status == 401 and "token" in body["detail"]
     status, body = anonymous.status_of("POST", "/api/login", {"name": "not a name", "token": TOKEN})
     assert status == 400 and "name" in body["detail"]
-    assert person(server, "ada").call("GET", "/api/queue")["me"] == "ada"
+    ada = person(server, "ada")
+    assert ada.call("GET", "/api/queue")["me"] == "ada"
+    status, body = ada.status_of("POST", "/api/next", {"types": ["rating"], "padding": "x" * 100_000})
+    assert status == 413 and "at most" in body["detail"]
+    status, body = ada.status_of("POST", "/api/next", {"types": ["ratings"]})
+    assert status == 400 and "unknown feedback type" in body["detail"]
     assert b"labelling" in anonymous.call("GET", "/")  # the login page itself is open
 
 
