@@ -42,6 +42,10 @@ def _env_section(record: dict[str, Any]) -> list[str]:
             f"| {e['mean']:.1f} ± {e['std']:.1f} | {success} |"
         )
     lines.append("")
+    baseline = record.get("random")
+    if baseline is not None:
+        success = "" if baseline.get("success_rate") is None else f", success rate {baseline['success_rate']:.0%}"
+        lines += [f"Uniformly random actions: {baseline['mean']:.1f} ± {baseline['std']:.1f}{success}.", ""]
     if paper_mean is not None:
         ratio = ours / paper_mean
         lines.append(

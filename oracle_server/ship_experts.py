@@ -16,12 +16,14 @@ import json
 import shutil
 import sys
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from oracle_server.experts import ALGORITHMS, SHIPPED_EXPERT_DIR, ObsNormalization, normalization_path
 from oracle_server.policy_file import POLICY_SUFFIX, export_policy
+from oracle_server.train_experts import evaluate
 
 
 def ship(source: Path, target: Path, algorithm: str) -> int:
@@ -76,6 +78,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     for checkpoint in chosen:
         name = checkpoint.name.removesuffix(".zip")
         total += ship(checkpoint, out / "checkpoints" / f"{name}{POLICY_SUFFIX}", algorithm)
+    if "random" not in record:  # trained before random baselines were recorded
+        record["random"] = asdict(evaluate(None, args.env, int(record["episodes"]), seed=10_000))
+        record_path.write_text(json.dumps(record, indent=2) + "\n")
     (out / "evaluation.json").write_text(json.dumps(record, indent=2) + "\n")
     print(f"{args.env}: {len(kept)} experts and {len(chosen)} checkpoints in {out} ({total / 1e6:.2f} MB)")
     return 0

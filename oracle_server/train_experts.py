@@ -120,15 +120,21 @@ class Evaluation:
     success_rate: float | None
 
 
-def evaluate(model_path: Path, env_id: str, episodes: int, seed: int) -> Evaluation:
-    expert = load_expert(model_path)
+def evaluate(model_path: Path | None, env_id: str, episodes: int, seed: int) -> Evaluation:
+    """An expert's returns over ``episodes`` (deterministic actions); ``model_path=None``: uniformly
+    random actions, the baseline experts must clearly beat."""
+    expert = None if model_path is None else load_expert(model_path)
     env = make_env(env_id, seed=seed)
+    env.action_space.seed(seed)
     returns, successes = [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
         done, total, success = False, 0.0, False
         while not done:
-            action = expert.act(np.asarray(obs, dtype=np.float64)[None])[0]
+            if expert is None:
+                action = env.action_space.sample()
+            else:
+                action = expert.act(np.asarray(obs, dtype=np.float64)[None])[0]
             obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             success = success or bool(info.get("success", False))
@@ -182,6 +188,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         training = json.loads((path.parent / "training.json").read_text())
         scores[f"seed{seed}"] = {**asdict(evaluation), **training}
         print(f"  seed {seed}: {evaluation.mean:.1f} ± {evaluation.std:.1f} over {args.episodes} episodes")
+    random_policy = evaluate(None, args.env, args.episodes, seed=10_000)
+    print(f"  random actions: {random_policy.mean:.1f} ± {random_policy.std:.1f}")
     ranked = sorted(finals, key=lambda s: scores[f"seed{s}"]["mean"], reverse=True)
     kept = ranked[: args.keep]
     # The ensemble lies where the oracle looks: <out>/<env>/*.zip and <out>/<env>/checkpoints/.
@@ -201,6 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "episodes": args.episodes,
         "kept": [f"seed{s}" for s in kept],
         "experts": scores,
+        "random": asdict(random_policy),
         "paper_expert_scores": list(recipe.paper_expert_scores),
         "source": recipe.source,
     }

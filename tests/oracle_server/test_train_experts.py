@@ -51,6 +51,7 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
     kept = record["kept"][0]
     assert record["experts"][kept]["mean"] == max(e["mean"] for e in record["experts"].values())
     assert all(len(e["returns"]) == 2 for e in record["experts"].values())
+    assert len(record["random"]["returns"]) == 2, "the random-policy baseline, over as many episodes"
 
     capsys.readouterr()
     assert train_experts(args) == 0  # resumable: finished seeds are not trained again
@@ -60,6 +61,7 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert model_card(["--dir", str(tmp_path), "--out", str(card)]) == 0
     text = card.read_text()
     assert f"## {TEST_ENV}" in text and "of the paper (target ≥ 80 %)" in text and "Not trained yet" in text
+    assert "Uniformly random actions:" in text
 
 
 @pytest.mark.slow
