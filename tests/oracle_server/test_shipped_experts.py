@@ -47,14 +47,15 @@ def test_a_correction_beats_the_segment_and_a_demonstration_starts_where_asked(e
         expert_dir=SHIPPED_EXPERT_DIR,
         state_dir=tmp_path,
         n_workers=0,
-        n_clusters=20,
-        calibration_steps=300,
-        calibration_segments=10,
+        n_clusters=10,
+        segment_length=15,
+        calibration_steps=100,  # highway-env steps cost 10-20 ms: keep the calibration small
+        calibration_segments=4,
     )
     oracle = Oracle.create(config, "shipped")
     sim = make_simulator(env_id)
     try:
-        segments = random_segments(env_id, 3, 30, seed=1)
+        segments = random_segments(env_id, 3, 15, seed=1)
         gamma = oracle.calibration.gamma
         corrections = oracle.answer(CorrectionQuery("c", env_id, segments=tuple(segments)))
         assert isinstance(corrections, CorrectionReply)
@@ -69,7 +70,7 @@ def test_a_correction_beats_the_segment_and_a_demonstration_starts_where_asked(e
             assert corrected > original, "a correction is returned only when it beats the segment"
             better += 1
         assert better >= 1, "the experts beat at least one random segment"
-        demos = oracle.answer(DemonstrationQuery("d", env_id, starts=(segments[0].start,), horizon=20))
+        demos = oracle.answer(DemonstrationQuery("d", env_id, starts=(segments[0].start,), horizon=10))
         assert isinstance(demos, DemonstrationReply) and demos.demonstrations[0] is not None
         demo = demos.demonstrations[0]
         assert np.array_equal(demo.start.physics, segments[0].start.physics)  # type: ignore[arg-type]
