@@ -23,6 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from oracle_server.envs import make_env
@@ -55,6 +56,10 @@ def _restore_normalization(venv: VecEnv, checkpoint: Path) -> None:
                 obs_rms.count = float(data["count"])
 
 
+REPLAY_BUFFER = "replay_buffer.pkl"
+"""Where an off-policy seed stopped by the time limit keeps its replay buffer for the next run."""
+
+
 def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
     """Train one seed to ``recipe.timesteps`` or the time limit; return its final model."""
     final = run_dir / "final.zip"
@@ -66,10 +71,13 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
     venv = _venv(recipe, seed)
     checkpoints = sorted((run_dir / "checkpoints").glob("step_*.zip"))
     algorithm = ALGORITHMS[recipe.algorithm]
+    buffer_path = run_dir / REPLAY_BUFFER
     if checkpoints:
         model = algorithm.load(checkpoints[-1], env=venv, device="cpu")
         _restore_normalization(venv, checkpoints[-1])
         print(f"  seed {seed}: resuming from {checkpoints[-1].name} ({model.num_timesteps:,} steps)")
+        if isinstance(model, OffPolicyAlgorithm) and buffer_path.is_file():
+            model.load_replay_buffer(buffer_path)  # SAC goes on learning from what it saw, not from scratch
     else:
         model = algorithm(  # type: ignore[call-arg]
             "MlpPolicy",
@@ -87,6 +95,12 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False, progress_bar=progress_bar)
     save_expert(model, run_dir / "checkpoints" / f"step_{model.num_timesteps:09d}.zip")
+    if isinstance(model, OffPolicyAlgorithm):
+        if callback.stopped_by_deadline:
+            # SB3's own (pickled) format: a local training file beside the checkpoints, never shipped.
+            model.save_replay_buffer(buffer_path)
+        else:
+            buffer_path.unlink(missing_ok=True)  # done: the buffer (up to GBs) is not needed any more
     if callback.stopped_by_deadline:
         print(f"  seed {seed}: stopped by the time limit at {model.num_timesteps:,} steps; rerun to continue")
     save_expert(model, final)

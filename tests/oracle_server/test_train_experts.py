@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from stable_baselines3 import SAC
 
 from oracle_server.expert_recipes import load_recipes
 from oracle_server.experts import ExpertFiles, load_expert
 from oracle_server.model_card import main as model_card
+from oracle_server.train_experts import REPLAY_BUFFER, train_seed
 from oracle_server.train_experts import main as train_experts
 from tests.conftest import TEST_ENV
 
@@ -79,3 +82,27 @@ def test_a_time_limited_seed_is_continued_not_taken_as_done(tmp_path: Path, caps
     second = json.loads(record_path.read_text())
     assert second["timesteps"] >= 2048 and not second["stopped_by_time_limit"]
     assert second["wall_s"] > first["wall_s"], "wall time adds up over resumes"
+
+
+@pytest.mark.slow
+def test_a_time_limited_sac_seed_keeps_its_replay_buffer(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    recipe = replace(
+        load_recipes()[TEST_ENV],
+        algorithm="sac",
+        timesteps=3000,
+        n_envs=1,
+        algorithm_kwargs={"learning_starts": 50, "buffer_size": 5000, "batch_size": 32},
+        policy_kwargs={"net_arch": [16, 16]},
+    )
+    run_dir = tmp_path / "seed0"
+    train_seed(recipe, 0, run_dir, time_limit_s=2.0, progress_bar=False)  # SAC updates: ~10 s for all 3000
+    buffer = run_dir / REPLAY_BUFFER
+    assert buffer.is_file(), "a stopped SAC seed keeps its replay buffer"
+    stopped = SAC.load(sorted((run_dir / "checkpoints").glob("step_*.zip"))[-1], device="cpu")
+    stopped.load_replay_buffer(buffer)
+    # The step during which the deadline struck is not stored (SB3 stops before storing it).
+    assert stopped.replay_buffer is not None and stopped.replay_buffer.size() == stopped.num_timesteps - 1 > 50
+    train_seed(recipe, 0, run_dir, time_limit_s=600, progress_bar=False)
+    assert not buffer.is_file(), "a finished seed drops it"
+    record = json.loads((run_dir / "training.json").read_text())
+    assert record["timesteps"] >= 3000 and not record["stopped_by_time_limit"]
