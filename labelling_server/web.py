@@ -29,6 +29,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
 from labelling_server.board import BoardError, TaskBoard, check_person
+from labelling_server.goals import task_goal
 from labelling_server.human import HumanAnswerer
 from protocol import FeedbackType
 
@@ -109,6 +110,7 @@ def create_app(answerer: HumanAnswerer, board: TaskBoard, token: str | None = No
             **board.snapshot(me),
             "me": me,
             "env_id": answerer.env_id,
+            "goal": task_goal(answerer.env_id),
             "types": [t.value for t in answerer.feedback_types],
         }
 

@@ -3,7 +3,7 @@
 // view per feedback type. Clips are JPEG sprite sheets played on canvases.
 
 const FPS = 20;
-const state = { task: null, index: null, shownAt: 0, keys: {} };
+const state = { task: null, index: null, shownAt: 0, keys: {}, goal: "" };
 const params = new URLSearchParams(location.search);
 const types = params.get("types") ? params.get("types").split(",") : null;
 
@@ -109,7 +109,8 @@ function buttons(choices) {
   // choices: [label, key, answer]; keys go into the page's shortcut table.
   const row = el("div", { class: "answers" });
   for (const [label, key, answer] of choices) {
-    row.appendChild(el("button", { text: `${label}`, "data-answer": JSON.stringify(answer), onclick: () => submit(answer) }, key ? el("kbd", { text: keyName(key) }) : ""));
+    const shortcut = key && keyName(key) !== label.trim() ? el("kbd", { text: keyName(key) }) : "";  // "7" needs no "7" key cap
+    row.appendChild(el("button", { text: `${label}`, "data-answer": JSON.stringify(answer), onclick: () => submit(answer) }, shortcut));
     if (key) state.keys[key] = () => submit(answer);
   }
   return row;
@@ -253,7 +254,7 @@ function showItem(index) {
   const item = task.items[index];
   document.getElementById("title").textContent =
     `${task.type.replace("_", " ")}: item ${index + 1} of ${task.items.length} (query ${task.query_id})`;
-  document.getElementById("hint").textContent = hints[task.type];
+  document.getElementById("hint").textContent = `Goal: ${state.goal} ${hints[task.type]}`;
   const box = document.getElementById("item");
   box.replaceChildren(...views[task.type](item));
   box.dataset.type = task.type; box.dataset.task = task.task_id; box.dataset.index = String(index);
@@ -287,6 +288,7 @@ async function nextTask() {
 async function refreshCounts() {
   try {
     const q = await api("GET", "/api/queue");
+    state.goal = q.goal;
     document.getElementById("env").textContent = `${q.env_id}, ${q.me}`;
     document.getElementById("counts").replaceChildren(...q.types.map((t) =>
       el("span", { text: `${t.replace("_", " ")}: ${q.answered[t] || 0} answered, ${q.waiting[t] || 0} waiting` })));
@@ -304,6 +306,5 @@ document.addEventListener("keydown", (event) => {
   if (action) { event.preventDefault(); action(); }
 });
 
-refreshCounts();
 setInterval(refreshCounts, 5000);
-nextTask();
+refreshCounts().then(nextTask);  // the goal first: every item's hint shows it

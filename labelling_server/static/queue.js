@@ -19,6 +19,7 @@ async function refresh() {
   document.getElementById("login").hidden = true;
   document.getElementById("queue").hidden = false;
   document.getElementById("env").textContent = q.env_id;
+  document.getElementById("goal").textContent = "Goal: " + q.goal;
   document.getElementById("who").textContent = "logged in as " + q.me;
   const people = Object.entries(q.answered_by).map(([who, n]) => `${who} ${n}`).join(", ");
   document.getElementById("mine").textContent = `You answered ${q.mine} items.` + (people ? ` By person: ${people}.` : "");

@@ -95,7 +95,8 @@ def test_the_page_needs_a_name_and_the_token(server: ServerProcess) -> None:
     status, body = anonymous.status_of("POST", "/api/login", {"name": "not a name", "token": TOKEN})
     assert status == 400 and "name" in body["detail"]
     ada = person(server, "ada")
-    assert ada.call("GET", "/api/queue")["me"] == "ada"
+    queue = ada.call("GET", "/api/queue")
+    assert queue["me"] == "ada" and "Hop forward" in queue["goal"], "people see what good behaviour is"
     status, body = ada.status_of("POST", "/api/next", {"types": ["rating"], "padding": "x" * 100_000})
     assert status == 413 and "at most" in body["detail"]
     status, body = ada.status_of("POST", "/api/next", {"types": ["ratings"]})
