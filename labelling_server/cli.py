@@ -131,7 +131,7 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> None:
     label_log = LabelLog(config.env_state_dir / "labels.sqlite")
     board = TaskBoard(args.lease_timeout, label_log)
     try:
-        answerer = HumanAnswerer(ground, renders, board, types, args.render_size)
+        answerer = HumanAnswerer(ground, renders, board, types, args.render_size, f"http://{args.host}:{args.port}/")
         web = uvicorn.Server(
             uvicorn.Config(create_app(answerer, board, args.token), host=args.host, port=args.port, log_level="warning")
         )

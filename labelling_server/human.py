@@ -80,6 +80,7 @@ class HumanAnswerer:
         board: the queue people take tasks from.
         types: the feedback types people answer here (the others get ``unsupported_type``).
         render_size: frame size of keyboard drives.
+        web_url: where people open the page (reported in the status).
     """
 
     def __init__(
@@ -89,12 +90,14 @@ class HumanAnswerer:
         board: TaskBoard,
         types: tuple[FeedbackType, ...],
         render_size: int = 240,
+        web_url: str = "",
     ) -> None:
         self.ground = ground
         self.renders = renders
         self.board = board
         self.asked_types = types
         self.render_size = render_size
+        self.web_url = web_url
         self.discrete = ground.info.discrete
         self._drives: dict[tuple[str, int], PlaySession] = {}
         self._drives_lock = threading.Lock()
@@ -125,6 +128,7 @@ class HumanAnswerer:
         board = self.board.snapshot()
         return {
             "people": True,
+            "web": self.web_url,
             "open_tasks": len(board["tasks"]),
             "waiting": board["waiting"],
             "answered_items": board["answered"],

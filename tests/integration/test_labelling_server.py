@@ -81,7 +81,7 @@ def take(page: PageClient) -> dict:  # type: ignore[type-arg]
 def test_status_lists_only_the_types_asked_of_people(client: FeedbackClient, segments: list[p.Segment]) -> None:
     status = client.status("lab-people")
     assert status is not None and status.feedback_types == (FeedbackType.RATING, FeedbackType.COMPARISON)
-    assert status.details["people"] is True
+    assert status.details["people"] is True and str(status.details["web"]).startswith("http://127.0.0.1:")
     reply = client.ask(p.DescriptionQuery("other-1", TEST_ENV, segments=(segments[0],)), "lab-people")
     assert isinstance(reply, p.ErrorReply) and reply.code is ErrorCode.UNSUPPORTED_TYPE
     assert "rating, comparison" in reply.message and "oracle-server" in reply.message
