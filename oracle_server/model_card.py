@@ -77,7 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
     ]
     if missing:
-        lines += [f"Not trained yet: {', '.join(missing)}.", ""]
+        lines += [f"No experts here yet: {', '.join(missing)}.", ""]
     for record in records:
         lines += _env_section(record)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -63,7 +63,7 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
     card = tmp_path / "experts.md"
     assert model_card(["--dir", str(tmp_path), "--out", str(card)]) == 0
     text = card.read_text()
-    assert f"## {TEST_ENV}" in text and "of the paper (target ≥ 80 %)" in text and "Not trained yet" in text
+    assert f"## {TEST_ENV}" in text and "of the paper (target ≥ 80 %)" in text and "No experts here yet" in text
     assert "Uniformly random actions:" in text
 
 
