@@ -26,13 +26,12 @@ from labelling_server.board import LabelLog, TaskBoard
 from labelling_server.human import HumanAnswerer
 from labelling_server.render import RenderPool
 from labelling_server.web import create_app
-from oracle_server.cli import parse_types
+from oracle_server.cli import add_answerer_arguments, add_network_arguments, parse_types
 from oracle_server.config import OracleConfig, ServiceConfig
-from oracle_server.experts import SHIPPED_EXPERT_DIR
 from oracle_server.oracle import Oracle, OracleError
 from oracle_server.service import AnswererService
 from oracle_server.transport import zenoh_config
-from protocol import DEFAULT_NAMESPACE, ErrorCode, FeedbackType
+from protocol import ErrorCode
 
 log = logging.getLogger("labelling_server")
 
@@ -49,19 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--env", required=True, help="environment id, e.g. Hopper-v5")
-    parser.add_argument(
-        "--types",
-        default=",".join(t.value for t in FeedbackType),
-        help="comma-separated feedback types people answer here (others: unsupported_type)",
+    add_answerer_arguments(
+        parser,
+        types_help="comma-separated feedback types people answer here (others: unsupported_type)",
+        experts_help="<env>/ experts (continuous control: the behaviours people choose demonstrations and "
+        "corrections from; default: the shipped ones)",
     )
-    parser.add_argument(
-        "--expert-dir",
-        type=Path,
-        default=SHIPPED_EXPERT_DIR,
-        help="<env>/ experts (continuous control: the behaviours people choose demonstrations and corrections "
-        "from; default: the shipped ones)",
-    )
-    parser.add_argument("--no-experts", action="store_true", help="load no experts")
     parser.add_argument(
         "--state-dir", type=Path, default=Path("labelling_state"), help="calibration, clusters, answer log"
     )
@@ -76,17 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
     calibration.add_argument("--clusters", type=int, default=50, help="k of the k-means (few: people judge each)")
     calibration.add_argument("--calibration-steps", type=int, default=2000)
     calibration.add_argument("--calibration-segments", type=int, default=100)
-    network = parser.add_argument_group("network")
-    network.add_argument("--namespace", default=DEFAULT_NAMESPACE)
-    network.add_argument("--answerer-id", default=None, help="default: labelling-<random>")
-    network.add_argument("--mode", default="peer", choices=["peer", "client", "router"])
-    network.add_argument(
-        "--listen", action="append", default=None, help="zenoh endpoint (repeatable; default tcp/127.0.0.1:7448)"
+    add_network_arguments(
+        parser,
+        answerer="labelling",
+        listen=DEFAULT_LISTEN,
+        pending_help="queries waiting for people before 'overloaded'",
     )
-    network.add_argument(
-        "--connect", action="append", default=[], help="zenoh endpoint to connect to, e.g. the oracle's or a router's"
-    )
-    network.add_argument("--max-pending", type=int, default=64, help="queries waiting for people before 'overloaded'")
     parser.add_argument("--workers", type=int, default=1, help="simulator worker processes (replay checks, rollouts)")
     parser.add_argument("--log-level", default="INFO")
     return parser

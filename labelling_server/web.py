@@ -28,7 +28,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
-from labelling_server.board import BoardError, TaskBoard, check_person
+from labelling_server.board import BoardError, Task, TaskBoard, check_person
 from labelling_server.goals import task_goal
 from labelling_server.human import HumanAnswerer
 from protocol import FeedbackType
@@ -174,7 +174,7 @@ def create_app(answerer: HumanAnswerer, board: TaskBoard, token: str | None = No
     return app
 
 
-def _task_view(task: Any) -> dict[str, Any]:
+def _task_view(task: Task) -> dict[str, Any]:
     return {
         "task_id": task.task_id,
         "type": task.feedback_type.value,

@@ -21,7 +21,7 @@ from oracle_server.oracle import Oracle
 from oracle_server.service import AnswererService
 from oracle_server.teacher import TeacherConfig
 from oracle_server.transport import zenoh_config
-from protocol import FeedbackType
+from protocol import DEFAULT_NAMESPACE, FeedbackType
 
 log = logging.getLogger("oracle_server")
 
@@ -29,6 +29,8 @@ EXIT_OK = 0
 EXIT_BAD_ARGUMENTS = 2
 EXIT_STARTUP_FAILED = 3
 
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+"""Where an oracle listens unless told otherwise (loopback only)."""
 STOP_POLL_S = 0.2
 """How often the main thread looks for a stop request (it also runs the signal handlers)."""
 
@@ -40,18 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--env", required=True, help="environment id, e.g. Walker2d-v5")
-    parser.add_argument(
-        "--types",
-        default=",".join(t.value for t in FeedbackType),
-        help="comma-separated feedback types it answers (others: unsupported_type, e.g. left to people)",
+    add_answerer_arguments(
+        parser,
+        types_help="comma-separated feedback types it answers (others: unsupported_type, e.g. left to people)",
+        experts_help="directory with <env>/*.zip or *.policy.npz experts (default: the ones shipped in the package)",
     )
-    parser.add_argument(
-        "--expert-dir",
-        type=Path,
-        default=SHIPPED_EXPERT_DIR,
-        help="directory with <env>/*.zip or *.policy.npz experts (default: the ones shipped in the package)",
-    )
-    parser.add_argument("--no-experts", action="store_true", help="load no experts (no demonstrations or corrections)")
     parser.add_argument(
         "--state-dir",
         type=Path,
@@ -83,20 +78,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     calibration.add_argument("--clusters", type=int, default=1000, help="k of the (state, action) k-means")
     calibration.add_argument("--refit-every", type=int, default=20_000, help="new pairs between full re-fits")
-    network = parser.add_argument_group("network")
-    network.add_argument("--namespace", default="rlhf", help="key prefix of this deployment")
-    network.add_argument("--answerer-id", default=None, help="this process's id (default: oracle-<random>)")
-    network.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh mode")
-    network.add_argument(
-        "--listen", action="append", default=None, help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)"
+    add_network_arguments(
+        parser, answerer="oracle", listen=DEFAULT_LISTEN, pending_help="queued queries before 'overloaded'"
     )
-    network.add_argument("--connect", action="append", default=[], help="endpoint to connect to (repeatable)")
-    network.add_argument("--max-pending", type=int, default=64, help="queued queries before 'overloaded'")
     parser.add_argument(
         "--workers", type=int, default=min(2, os.cpu_count() or 1), help="simulator worker processes (0: inline)"
     )
     parser.add_argument("--log-level", default="INFO")
     return parser
+
+
+def add_answerer_arguments(parser: argparse.ArgumentParser, *, types_help: str, experts_help: str) -> None:
+    """``--types``, ``--expert-dir`` and ``--no-experts``, as every answerer takes them."""
+    parser.add_argument("--types", default=",".join(t.value for t in FeedbackType), help=types_help)
+    parser.add_argument("--expert-dir", type=Path, default=SHIPPED_EXPERT_DIR, help=experts_help)
+    parser.add_argument("--no-experts", action="store_true", help="load no experts")
+
+
+def add_network_arguments(parser: argparse.ArgumentParser, *, answerer: str, listen: str, pending_help: str) -> None:
+    """The Zenoh options of an answerer (``answerer``: the prefix of its random id)."""
+    network = parser.add_argument_group("network")
+    network.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="key prefix of this deployment")
+    network.add_argument("--answerer-id", default=None, help=f"this process's id (default: {answerer}-<random>)")
+    network.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh mode")
+    network.add_argument(
+        "--listen", action="append", default=None, help=f"endpoint to listen on (repeatable; default {listen})"
+    )
+    network.add_argument(
+        "--connect", action="append", default=[], help="endpoint to connect to (repeatable), e.g. a router's"
+    )
+    network.add_argument("--max-pending", type=int, default=64, help=pending_help)
 
 
 def server_command(
@@ -168,7 +179,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[OracleConfig, ServiceCo
         n_clusters=args.clusters,
         refit_every=args.refit_every,
     )
-    listen = tuple(args.listen) if args.listen is not None else ("tcp/127.0.0.1:7447",)
+    listen = tuple(args.listen) if args.listen is not None else (DEFAULT_LISTEN,)
     service = ServiceConfig(
         answerer_id=args.answerer_id or f"oracle-{uuid.uuid4().hex[:8]}",
         namespace=args.namespace,

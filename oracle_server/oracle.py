@@ -301,7 +301,7 @@ class Oracle:
         model = self.clusters.model
         true_rewards = model.mean_rewards()
         populated = true_rewards[model.counts > 0]
-        low, high = float(populated.min()), float(populated.max())
+        low, high = self.cluster_reward_range(model)
         perturbed: dict[int, float] = {}
 
         def judged(i: int) -> float:
@@ -339,23 +339,13 @@ class Oracle:
         populated = model.mean_rewards()[model.counts > 0]
         return float(populated.min()), float(populated.max())
 
-    def replay(self, segments: Sequence[Segment]) -> list[np.ndarray]:
-        """True rewards of each segment; ``OracleError`` (naming the item) for one that does not replay."""
-        try:
-            return self.pool.replay_segments(segments)()
-        except ItemError as error:
-            raise OracleError(error.code, str(error)) from None
-
     def rollouts(self, starts: Sequence[SimState], horizon: int, *, seed: int) -> list[list[Rollout]]:
         """Per start state: every expert's rollout, then one of random behaviour (for people to
-        choose from; ``OracleError`` for a start that does not restore)."""
+        choose from; ``ItemError`` for a start that does not restore)."""
         experts = range(len(self.info.expert_names))
         futures = [self.pool.submit("expert_rollouts", e, list(starts), horizon) for e in experts]
         futures.append(self.pool.submit("random_rollouts", list(starts), horizon, seed))
-        try:
-            per_policy = [future.result() for future in futures]
-        except ItemError as error:
-            raise OracleError(error.code, str(error)) from None
+        per_policy = [future.result() for future in futures]
         return [[rollouts[i] for rollouts in per_policy] for i in range(len(starts))]
 
     def observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None) -> None:

@@ -7,16 +7,6 @@ const state = { task: null, index: null, shownAt: 0, keys: {}, goal: "" };
 const params = new URLSearchParams(location.search);
 const types = params.get("types") ? params.get("types").split(",") : null;
 
-async function api(method, url, body) {
-  const response = await fetch(url, {
-    method, headers: { "Content-Type": "application/json" },
-    body: body === undefined ? undefined : JSON.stringify(body),
-  });
-  const data = await response.json().catch(() => ({}));
-  if (!response.ok) { const e = new Error(data.detail || response.statusText); e.status = response.status; throw e; }
-  return data;
-}
-
 function el(tag, attrs = {}, ...children) {
   const node = document.createElement(tag);
   for (const [k, v] of Object.entries(attrs)) {

@@ -1,14 +1,5 @@
 "use strict";
 // The queue page: log in, then counts per type and the open tasks, refreshed every 2 s.
-async function api(method, url, body) {
-  const response = await fetch(url, {
-    method, headers: { "Content-Type": "application/json" },
-    body: body === undefined ? undefined : JSON.stringify(body),
-  });
-  const data = await response.json().catch(() => ({}));
-  if (!response.ok) { const e = new Error(data.detail || response.statusText); e.status = response.status; throw e; }
-  return data;
-}
 
 function cell(row, text) { const td = document.createElement("td"); td.textContent = text; row.appendChild(td); }
 
