@@ -3,7 +3,8 @@
 For each feedback type, in one run and interleaved query by query (the machine is shared and
 noisy: only ratios within a run mean much):
 
-- zenoh: a query to ``oracle-server`` in another process, encode to decode on the asking side;
+- zenoh: a query to ``oracle-server`` in another process, from encoding the query to decoding the
+  reply on the asking side;
 - in-process: ``Oracle.answer`` of the same query, timed inside a third process that holds an
   oracle of its own (same workers, same state; not in the asking process, whose interpreter its
   background threads would otherwise share);
@@ -13,7 +14,7 @@ noisy: only ratios within a run mean much):
 Target: ``(zenoh - in-process) / echo <= 1.5`` at the median. Then throughput of rating queries
 with 1 and with 4 concurrent client processes (target: 4 clients >= 1.5x one client).
 
-Run:  python bench/oracle_latency.py --env Walker2d-v5 --expert-dir demo_experts
+Run:  python bench/oracle_latency.py --env Walker2d-v5   (the shipped experts)
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from oracle_server.ask import one_query_per_type, random_segments
 from oracle_server.cli import server_command
 from oracle_server.client import FeedbackClient
 from oracle_server.config import OracleConfig
-from oracle_server.experts import ExpertFiles
+from oracle_server.experts import SHIPPED_EXPERT_DIR, ExpertFiles
 from oracle_server.oracle import Oracle
 from oracle_server.training import train_expert
 from oracle_server.transport import MSGPACK, free_port, zenoh_config
@@ -153,11 +154,26 @@ class Series:
     """Per query: the round trip minus the server's own time for ``Oracle.answer`` (its attachment)."""
     query_bytes: int
     reply_bytes: int
+    parts: dict[str, list[float]]
+    """Per query, where the round trip went: the asker's encode and decode, the server's
+    ``queued_s``, ``decode_s``, ``answer_s`` and ``encode_s`` (its attachment), and ``transport``,
+    the rest (Zenoh both ways, to compare with the echo)."""
+
+
+PARTS = ("client_encode", "queued_s", "decode_s", "answer_s", "encode_s", "transport", "client_decode")
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
     array = np.array(values) * 1e6
     return {"p50_us": float(np.percentile(array, 50)), "p99_us": float(np.percentile(array, 99))}
+
+
+def _timings(attachment: zenoh.ZBytes | None) -> dict[str, float]:
+    """The server's ``name=seconds;...`` attachment (docs/protocol.md § 1)."""
+    if attachment is None:
+        return {}
+    pairs = (item.split("=", 1) for item in attachment.to_bytes().decode().split(";") if "=" in item)
+    return {name: float(value) for name, value in pairs}
 
 
 def measure(
@@ -171,34 +187,45 @@ def measure(
 ) -> dict[FeedbackType, Series]:
     results: dict[FeedbackType, Series] = {}
     for feedback_type in FeedbackType:
-        series = Series([], [], [], [], 0, 0)
+        series = Series([], [], [], [], 0, 0, {part: [] for part in PARTS})
         query_key = client.keys.query(env_id, feedback_type, answerer)
         for rep in range(n + 5):  # 5 warm-up rounds
             query: Query = one_query_per_type(env_id, segments, f"b{rep}")[list(FeedbackType).index(feedback_type)]
-            payload = encode(query)
             started = time.perf_counter()
+            payload = encode(query)
+            sent = time.perf_counter()
             replies = list(session.get(query_key, payload=payload, encoding=MSGPACK, timeout=60))
             sample = replies[0].ok if replies else None
             if sample is None:
                 raise RuntimeError(f"{feedback_type.value}: no reply")
+            received = time.perf_counter()
             reply = decode(sample.payload.to_bytes())
-            zenoh_s = time.perf_counter() - started
-            attachment = sample.attachment
-            answer_s = float(attachment.to_bytes().decode().removeprefix("answer_s=")) if attachment else float("nan")
+            decoded = time.perf_counter()
+            zenoh_s = decoded - started
+            server = _timings(sample.attachment)
             if isinstance(reply, ErrorReply):
                 raise RuntimeError(f"{feedback_type.value}: {reply.code.value}: {reply.message}")
             reply_size = len(encode(reply))
             in_process_s = runner.answer_seconds(encode(replace(query, query_id=f"i{rep}")))  # type: ignore[type-var]
-            started = time.perf_counter()
+            echo_started = time.perf_counter()
             echoed = list(session.get(ECHO_KEY, payload=payload, attachment=str(reply_size).encode(), timeout=10))
-            echo_s = time.perf_counter() - started
+            echo_s = time.perf_counter() - echo_started
             assert echoed and echoed[0].ok is not None and len(echoed[0].ok.payload.to_bytes()) == reply_size
             if rep >= 5:
                 series.zenoh.append(zenoh_s)
-                series.service_overhead.append(zenoh_s - answer_s)
+                series.service_overhead.append(zenoh_s - server["answer_s"])
                 series.in_process.append(in_process_s)
                 series.echo.append(echo_s)
                 series.query_bytes, series.reply_bytes = len(payload), reply_size
+                on_server = sum(server[name] for name in ("queued_s", "decode_s", "answer_s", "encode_s"))
+                parts = {
+                    **{name: server[name] for name in ("queued_s", "decode_s", "answer_s", "encode_s")},
+                    "client_encode": sent - started,
+                    "client_decode": decoded - received,
+                    "transport": (received - sent) - on_server,
+                }
+                for name, seconds in parts.items():
+                    series.parts[name].append(seconds)
         results[feedback_type] = series
     return results
 
@@ -248,7 +275,7 @@ def start(command: list[str]) -> subprocess.Popen[str]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Walker2d-v5")
-    parser.add_argument("--expert-dir", type=Path, default=Path("demo_experts"))
+    parser.add_argument("--expert-dir", type=Path, default=SHIPPED_EXPERT_DIR)
     parser.add_argument("--queries", type=int, default=200, help="measured queries per type")
     parser.add_argument("--seconds", type=float, default=10.0, help="duration of each throughput run")
     parser.add_argument("--workers", type=int, default=2)
@@ -349,7 +376,9 @@ def main() -> int:
         per_query_ratio = overhead["p50_us"] / e["p50_us"]
         # The server's own p50 (decode + answer + encode, from its status).
         server_us = float(server_side.get(feedback_type.value, {}).get("p50_ms", float("nan"))) * 1e3
+        parts = {name: float(np.median(values) * 1e6) for name, values in s.parts.items()}
         report["types"][feedback_type.value] = {  # type: ignore[index]
+            "parts_p50_us": parts,
             "server_side_p50_us": server_us,
             "service_overhead": overhead,
             "service_overhead_ratio_p50": per_query_ratio,
@@ -365,6 +394,12 @@ def main() -> int:
             f" {i['p50_us']:>7.0f}/{i['p99_us']:<9.0f} {e['p50_us']:>6.0f}/{e['p99_us']:<8.0f} {ratio:>10.2f}"
             f" {server_us:>10.0f} {overhead['p50_us']:>9.0f} {per_query_ratio:>10.2f}"
         )
+    print("\nwhere the round trip went, p50 us (transport: the rest, Zenoh both ways; compare with echo):")
+    print(f"{'type':<23} " + " ".join(f"{name:>13}" for name in PARTS) + f" {'echo':>7}")
+    for feedback_type, s in results.items():
+        parts = report["types"][feedback_type.value]["parts_p50_us"]  # type: ignore[index]
+        echo_us = float(np.median(s.echo) * 1e6)
+        print(f"{feedback_type.value:<23} " + " ".join(f"{parts[name]:>13.0f}" for name in PARTS) + f" {echo_us:>7.0f}")
     report["throughput"] = {"one_client_qps": one, "four_clients_qps": four, "speedup": four / one}
     print(f"\nrating throughput: 1 client {one:.0f} q/s, 4 clients {four:.0f} q/s, speed-up {four / one:.2f}x")
     args.out.parent.mkdir(parents=True, exist_ok=True)

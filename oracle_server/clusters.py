@@ -274,15 +274,30 @@ class StateActionClusters:
         )
 
     def _append(self, raw: np.ndarray, rewards: np.ndarray) -> None:
-        for x, r in zip(raw, rewards, strict=True):
-            if self._size < self._buffer_size:
-                self._raw[self._size], self._rewards[self._size] = x, r
-                self._size += 1
-            else:  # reservoir sampling: a uniform sample of every step seen
-                j = int(self._rng.integers(0, self._seen + 1))
-                if j < self._buffer_size:
-                    self._raw[j], self._rewards[j] = x, r
-            self._seen += 1
+        """Add steps to the buffer; once it is full, reservoir sampling keeps a uniform sample of
+        every step seen. Vectorised: a Python loop over the steps would hold the interpreter for
+        milliseconds per update, and the answering threads would wait for it."""
+        fill = min(len(raw), self._buffer_size - self._size)
+        if fill > 0:
+            self._raw[self._size : self._size + fill] = raw[:fill]
+            self._rewards[self._size : self._size + fill] = rewards[:fill]
+            self._size += fill
+            self._seen += fill
+        rest = len(raw) - fill
+        if rest <= 0:
+            return
+        # Step i of the rest replaces a uniform slot of the seen + i + 1 so far, if that slot is in the buffer.
+        slots = self._rng.integers(0, self._seen + 1 + np.arange(rest))
+        self._seen += rest
+        taken = np.flatnonzero(slots < self._buffer_size)
+        if not len(taken):
+            return
+        # A slot drawn twice keeps the later step, as one-by-one replacement would.
+        reversed_slots = slots[taken][::-1]
+        _, first_in_reversed = np.unique(reversed_slots, return_index=True)
+        positions = taken[len(taken) - 1 - first_in_reversed]
+        self._raw[slots[positions]] = raw[fill + positions]
+        self._rewards[slots[positions]] = rewards[fill + positions]
 
     def _refit(self, *, initial: bool) -> None:
         raw, rewards = self._raw[: self._size], self._rewards[: self._size]

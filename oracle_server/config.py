@@ -73,3 +73,8 @@ class ServiceConfig:
     """Threads that answer queries (they wait on the worker processes, so more than the cores)."""
     status_period_s: float = 30.0
     """How often the rating window and clusters are persisted."""
+    switch_interval_s: float = 0.001
+    """The interpreter's thread switch interval while serving (``sys.setswitchinterval``; Python's
+    default is 0.005). A thread that needs the interpreter while another computes (a k-means
+    update, a publication) waits up to this long for it; 1 ms keeps that wait below a Zenoh round
+    trip."""

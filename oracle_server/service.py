@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import sys
 import threading
 import time
 from collections import Counter, OrderedDict, deque
@@ -60,6 +61,10 @@ class ServiceStats:
         self._latencies: dict[str, deque[float]] = {t.value: deque(maxlen=window) for t in FeedbackType}
         self.replies: Counter[str] = Counter()
         self.errors: Counter[str] = Counter()
+        self.records_published = 0
+        """Feedback records put on ``feedback/<type>``."""
+        self.records_unheard = 0
+        """Replies whose record was not built: nobody subscribed to their ``feedback/<type>``."""
 
     def record(self, feedback_type: FeedbackType, latency_s: float, error: ErrorCode | None) -> None:
         with self._lock:
@@ -76,7 +81,20 @@ class ServiceStats:
                 for t, v in self._latencies.items()
                 if v
             }
-            return {"replies": dict(self.replies), "errors": dict(self.errors), "latency": latency}
+            return {
+                "replies": dict(self.replies),
+                "errors": dict(self.errors),
+                "latency": latency,
+                "records_published": self.records_published,
+                "records_unheard": self.records_unheard,
+            }
+
+    def count_record(self, *, published: bool) -> None:
+        with self._lock:
+            if published:
+                self.records_published += 1
+            else:
+                self.records_unheard += 1
 
 
 class Answerer(Protocol):
@@ -127,7 +145,9 @@ class AnswererService:
 
     def start(self, session: zenoh.Session) -> None:
         """Declare publishers, queryables, the status key and the liveliness token (last: once it is
-        visible, the answerer is ready)."""
+        visible, the answerer is ready). Sets the process's thread switch interval (see
+        ``ServiceConfig.switch_interval_s``)."""
+        sys.setswitchinterval(self.config.switch_interval_s)
         aid = self.config.answerer_id
         # Every type gets a queryable, so a type the answerer cannot serve (no experts, not asked of
         # people) gets a clear error reply; the status lists only the types it serves.
@@ -196,6 +216,7 @@ class AnswererService:
     def _serve(self, feedback_type: FeedbackType, query: zenoh.Query, received: float) -> None:
         query_id: str | None = None
         released = False
+        started = time.perf_counter()
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             message = decode(payload)
@@ -209,15 +230,28 @@ class AnswererService:
             asked = cast(Query, message)
             answer_started = time.perf_counter()
             reply = self.answerer.answer(asked)
-            answer_s = time.perf_counter() - answer_started
+            answered = time.perf_counter()
             data = encode(reply)
-            latency = time.perf_counter() - received
+            encoded = time.perf_counter()
+            latency = encoded - received
             self.stats.record(feedback_type, latency, None)
             # Free the slot before the asker can see the reply, so its next query finds it free.
             self._release()
             released = True
-            self._send(query, data, answer_s)
-            first_time = self._first_publication(feedback_type, asked.query_id, data)
+            self._send(
+                query,
+                data,
+                # Diagnostics for askers (docs/protocol.md § 1): where the server's time went.
+                answer_s=answered - answer_started,
+                queued_s=started - received,
+                decode_s=answer_started - started,
+                encode_s=encoded - answered,
+            )
+            # Nobody subscribed to feedback/<type>: Zenoh would drop the record, so don't build it
+            # (its encoding would compete with the reply's delivery for the cores).
+            publish = self._has_listeners(feedback_type) and self._first_publication(
+                feedback_type, asked.query_id, data
+            )
         except ProtocolError as error:
             self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
             return
@@ -229,12 +263,21 @@ class AnswererService:
             text = f"internal error ({type(error).__name__}: {error}); logged by the oracle"
             self._fail(query, query_id, feedback_type, ErrorCode.INTERNAL, text, received, released)
             return
-        if not first_time:
+        if not publish:
             return
         record = FeedbackRecord(
             env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
         )
         self._publish(feedback_type, record)
+
+    def _has_listeners(self, feedback_type: FeedbackType) -> bool:
+        publisher = self._publishers.get(feedback_type)
+        # The stubs say bool; zenoh 1.10 returns a MatchingStatus whose `matching` is the bool.
+        status: Any = publisher.matching_status if publisher is not None else None
+        listened = bool(getattr(status, "matching", status))
+        if not listened:
+            self.stats.count_record(published=False)
+        return listened
 
     def _first_publication(self, feedback_type: FeedbackType, query_id: str, reply: bytes) -> bool:
         key = (feedback_type.value, query_id, hashlib.sha1(reply).digest())
@@ -246,12 +289,12 @@ class AnswererService:
                 self._published.popitem(last=False)
             return True
 
-    def _send(self, query: zenoh.Query, data: bytes, answer_s: float) -> None:
+    def _send(self, query: zenoh.Query, data: bytes, **timings: float) -> None:
         """Send the final reply. An asker that gave up (a person took longer than its timeout) does
         not lose the answer: it is published on ``feedback/<type>`` all the same."""
         try:
-            # The attachment (not part of the message) tells askers how long the answer itself took.
-            query.reply(query.key_expr, data, encoding=MSGPACK, attachment=f"answer_s={answer_s:.9f}".encode())
+            attachment = ";".join(f"{name}={seconds:.9f}" for name, seconds in timings.items()).encode()
+            query.reply(query.key_expr, data, encoding=MSGPACK, attachment=attachment)
         except Exception:  # a query past its timeout: the publication still carries the answer
             log.warning("could not send a reply (the asker may have timed out); it is still published", exc_info=True)
         finally:
@@ -274,6 +317,7 @@ class AnswererService:
     def _publish(self, feedback_type: FeedbackType, record: FeedbackRecord) -> None:
         try:
             self._publishers[feedback_type].put(encode(record))
+            self.stats.count_record(published=True)
         except Exception:  # the reply went out; a record too large or a closing session must not kill the thread
             log.exception("could not publish the %s record of %s", feedback_type.value, record.query.query_id)
 

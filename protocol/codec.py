@@ -434,6 +434,8 @@ def decode(data: bytes) -> Message:
 def _map(name: str, wire: Any, *, required: set[str], optional: set[str] = frozenset()) -> dict[str, Any]:  # type: ignore[assignment]
     if not isinstance(wire, dict):
         raise DecodeError(f"{name}: expected a map")
+    if wire.keys() == required:  # the common case, in one comparison
+        return wire
     keys = set(wire)
     if missing := required - keys:
         raise DecodeError(f"{name}: missing field(s) {sorted(missing)}")

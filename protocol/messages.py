@@ -373,8 +373,10 @@ class Description:
             raise ValidationError("description.cluster_ids: must be non-negative, distinct and ascending")
         if (sizes < 0).any():
             raise ValidationError("description.sizes: must be non-negative")
-        missing = np.setdiff1d(assignments, ids)
-        if len(missing):
+        # ids are ascending, so a binary search finds each assignment's row (cheaper than setdiff1d).
+        rows = np.minimum(np.searchsorted(ids, assignments), max(k - 1, 0))
+        if len(assignments) and (k == 0 or (ids[rows] != assignments).any()):
+            missing = np.setdiff1d(assignments, ids)
             raise ValidationError(f"description: assignments name clusters {missing.tolist()} that are not described")
         for name, value in (
             ("assignments", assignments),

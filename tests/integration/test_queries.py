@@ -194,6 +194,52 @@ def test_every_answered_query_is_published_as_a_feedback_record(
         assert 0 <= record.latency_s <= finished - started
 
 
+def test_a_reply_says_where_the_servers_time_went(session: zenoh.Session, segments: list[p.Segment]) -> None:
+    query = p.RatingQuery("timed", TEST_ENV, (segments[0],))
+    started = time.perf_counter()
+    replies = list(session.get(p.Keys().query(TEST_ENV, FeedbackType.RATING, MAIN_ANSWERER), payload=p.encode(query)))
+    round_trip = time.perf_counter() - started
+    sample = replies[0].ok
+    assert sample is not None and sample.attachment is not None
+    pairs = dict(item.split("=") for item in sample.attachment.to_bytes().decode().split(";"))
+    timings = {name: float(value) for name, value in pairs.items()}
+    assert set(timings) == {"answer_s", "queued_s", "decode_s", "encode_s"}
+    assert all(seconds >= 0 for seconds in timings.values())
+    assert sum(timings.values()) < round_trip
+
+
+def test_no_record_is_built_while_nobody_subscribes_to_the_feedback_topics(
+    session: zenoh.Session, client: FeedbackClient, segments: list[p.Segment]
+) -> None:
+    def counts() -> tuple[int, int]:
+        status = client.status(MAIN_ANSWERER)
+        assert status is not None
+        return int(status.details["records_published"]), int(status.details["records_unheard"])  # type: ignore[call-overload]
+
+    published, unheard = counts()
+    for i in range(3):
+        reply = client.ask(p.RatingQuery(f"unheard-{i}", TEST_ENV, (segments[0],)), MAIN_ANSWERER)
+        assert isinstance(reply, p.RatingReply)
+    assert _wait_for(lambda: counts() == (published, unheard + 3), timeout=5), counts()
+
+    heard: list[str] = []
+    subscriber = session.declare_subscriber(
+        p.Keys().feedback(FeedbackType.RATING),
+        lambda s: heard.append(p.decode(s.payload.to_bytes()).query.query_id),  # type: ignore[union-attr]
+    )
+    try:
+        for i in range(100):  # until the subscription has reached the server
+            client.ask(p.RatingQuery(f"heard-{i}", TEST_ENV, (segments[0],)), MAIN_ANSWERER)
+            if _wait_for(lambda i=i: f"heard-{i}" in heard, timeout=0.2):
+                break
+        else:
+            pytest.fail("no record arrived for 100 answered queries")
+        now_published, _ = counts()
+        assert now_published >= published + 1
+    finally:
+        subscriber.undeclare()
+
+
 def test_status_reports_calibration_clusters_experts_counts_and_latencies(
     client: FeedbackClient, segments: list[p.Segment]
 ) -> None:

@@ -232,6 +232,35 @@ def test_reservoir_keeps_buffer_size_as_a_uniform_sample() -> None:
         clusters.stop()
 
 
+def test_reservoir_replaces_as_one_step_at_a_time_would() -> None:
+    """The vectorised reservoir gives the buffer that replacing step by step gives with the same
+    draws, including a slot drawn twice in one batch (the later step stays)."""
+    observations, actions, _ = _blobs(40, seed=1)
+    clusters = StateActionClusters(
+        observations, actions, np.zeros(40), n_clusters=4, buffer_size=50, refit_every=10**9, seed=3, path=None
+    )
+    new_obs, new_act, _ = _blobs(400, seed=2)
+    rewards = np.arange(400, dtype=np.float64) + 1.0  # each step is told apart by its reward
+    expected_rewards = clusters._rewards[:50].copy()
+    expected_rewards[40:50] = rewards[:10]
+    draws = np.random.default_rng(3)
+    draws.__setstate__(clusters._rng.__getstate__())  # the draws the buffer is about to make
+    slots = draws.integers(0, 50 + 1 + np.arange(390))
+    assert len(np.unique(slots[slots < 50])) < np.sum(slots < 50), "the case of a slot drawn twice is covered"
+    for i, slot in enumerate(slots):
+        if slot < 50:
+            expected_rewards[slot] = rewards[10 + i]
+
+    clusters._append(clusters.features.raw(new_obs, new_act), rewards)
+
+    assert clusters.buffered == 50 and clusters._seen == 440
+    assert np.array_equal(clusters._rewards[:50], expected_rewards)
+    rows = {float(r): i for i, r in enumerate(rewards)}
+    raw_new = clusters.features.raw(new_obs, new_act)
+    for slot in np.flatnonzero(expected_rewards > 0):
+        assert np.array_equal(clusters._raw[slot], raw_new[rows[float(expected_rewards[slot])]])
+
+
 def test_an_initial_buffer_larger_than_buffer_size_is_sampled_down() -> None:
     observations, actions, rewards = _blobs(400, seed=1)
     clusters = StateActionClusters(
