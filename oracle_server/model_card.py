@@ -1,9 +1,9 @@
 """``oracle-model-card``: the experts' model card, generated from ``oracle-train-experts`` records.
 
-Reads ``<dir>/<env>/evaluation.json`` (by default the shipped experts') for every environment and writes one
-Markdown table per environment: algorithm, steps, wall time, seeds, each expert's evaluation
-return (mean ± std over episodes; success rate for Meta-World), and the paper's expert scores
-(appendix B) beside them.
+Reads ``<dir>/<env>/evaluation.json`` (by default the shipped experts') for every environment and
+writes one Markdown table per environment: algorithm, steps, wall time, seeds, each expert's
+evaluation return (mean ± std over episodes; success rate for Meta-World, crash rate for
+highway-env), and the paper's expert scores (appendix B) beside them.
 """
 
 from __future__ import annotations
@@ -32,20 +32,23 @@ def _env_section(record: dict[str, Any]) -> list[str]:
         f"{record['algorithm'].upper()}, {record['timesteps']:,} steps per seed planned, gamma {record['gamma']}, "
         f"evaluated over {record['episodes']} episodes with deterministic actions. Recipe: {record['source']}.",
         "",
-        "| seed | kept | steps | wall time | return mean ± std | success rate |",
-        "|---|---|---|---|---|---|",
+        "| seed | kept | steps | wall time | return mean ± std | success rate | crash rate |",
+        "|---|---|---|---|---|---|---|",
     ]
     for seed, e in sorted(experts.items()):
-        success = "" if e.get("success_rate") is None else f"{e['success_rate']:.0%}"
         lines.append(
             f"| {seed} | {'yes' if seed in kept else 'no'} | {e['timesteps']:,} | {e['wall_s'] / 60:.1f} min "
-            f"| {e['mean']:.1f} ± {e['std']:.1f} | {success} |"
+            f"| {e['mean']:.1f} ± {e['std']:.1f} | {_rate(e, 'success_rate')} | {_rate(e, 'crash_rate')} |"
         )
     lines.append("")
     baseline = record.get("random")
     if baseline is not None:
-        success = "" if baseline.get("success_rate") is None else f", success rate {baseline['success_rate']:.0%}"
-        lines += [f"Uniformly random actions: {baseline['mean']:.1f} ± {baseline['std']:.1f}{success}.", ""]
+        rates = "".join(
+            f", {label} {_rate(baseline, key)}"
+            for key, label in (("success_rate", "success rate"), ("crash_rate", "crash rate"))
+            if baseline.get(key) is not None
+        )
+        lines += [f"Uniformly random actions: {baseline['mean']:.1f} ± {baseline['std']:.1f}{rates}.", ""]
     if paper_mean is not None:
         ratio = ours / paper_mean
         lines.append(
@@ -55,6 +58,12 @@ def _env_section(record: dict[str, Any]) -> list[str]:
     else:
         lines.append(f"Ensemble mean {ours:.1f}; the paper gives no expert scores for this environment.")
     return [*lines, ""]
+
+
+def _rate(scores: dict[str, Any], key: str) -> str:
+    """A rate as a percentage, or blank where the environment has none (success: Meta-World;
+    crashes: highway-env)."""
+    return "" if scores.get(key) is None else f"{scores[key]:.0%}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

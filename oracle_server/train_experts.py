@@ -132,6 +132,9 @@ class Evaluation:
     mean: float
     std: float
     success_rate: float | None
+    """Meta-World: episodes in which the task was solved at some step."""
+    crash_rate: float | None = None
+    """highway-env: episodes that ended in a collision."""
 
 
 def evaluate(model_path: Path | None, env_id: str, episodes: int, seed: int) -> Evaluation:
@@ -140,10 +143,10 @@ def evaluate(model_path: Path | None, env_id: str, episodes: int, seed: int) -> 
     expert = None if model_path is None else load_expert(model_path)
     env = make_env(env_id, seed=seed)
     env.action_space.seed(seed)
-    returns, successes = [], []
+    returns, successes, crashes = [], [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
-        done, total, success = False, 0.0, False
+        done, total, success, crashed = False, 0.0, False, False
         while not done:
             if expert is None:
                 action = env.action_space.sample()
@@ -152,16 +155,19 @@ def evaluate(model_path: Path | None, env_id: str, episodes: int, seed: int) -> 
             obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             success = success or bool(info.get("success", False))
+            crashed = crashed or bool(info.get("crashed", False))
             done = terminated or truncated
         returns.append(total)
         successes.append(success)
+        crashes.append(crashed)
     env.close()
-    is_metaworld = "success" in info
+    is_metaworld, is_highway = "success" in info, "crashed" in info
     return Evaluation(
         returns=returns,
         mean=float(np.mean(returns)),
         std=float(np.std(returns)),
         success_rate=float(np.mean(successes)) if is_metaworld else None,
+        crash_rate=float(np.mean(crashes)) if is_highway else None,
     )
 
 
@@ -179,6 +185,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--timesteps", type=int, default=None, help="override the recipe's timesteps")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per expert")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--evaluate-only",
+        action="store_true",
+        help="train nothing: evaluate each seed's last model again (e.g. with more --episodes), re-pick the ensemble",
+    )
     args = parser.parse_args(argv)
     recipes = load_recipes()
     if args.env not in recipes:
@@ -192,18 +203,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{args.env}: {recipe.algorithm.upper()} x {args.seeds} seeds, {recipe.timesteps:,} steps each "
         f"(at most {args.time_limit:g} min per seed), keeping the best {args.keep}"
     )
-    finals = {
-        seed: train_seed(recipe, seed, env_dir / "runs" / f"seed{seed}", args.time_limit * 60, not args.no_progress)
-        for seed in range(args.seeds)
-    }
+    if args.evaluate_only:
+        finals = {seed: env_dir / "runs" / f"seed{seed}" / "final.zip" for seed in range(args.seeds)}
+        if missing := [str(path) for path in finals.values() if not path.is_file()]:
+            print(f"oracle-train-experts: nothing to evaluate, no {', '.join(missing)}", file=sys.stderr)
+            return 2
+    else:
+        finals = {
+            seed: train_seed(recipe, seed, env_dir / "runs" / f"seed{seed}", args.time_limit * 60, not args.no_progress)
+            for seed in range(args.seeds)
+        }
     scores: dict[str, Any] = {}
     for seed, path in finals.items():
         evaluation = evaluate(path, args.env, args.episodes, seed=10_000 + seed)
         training = json.loads((path.parent / "training.json").read_text())
         scores[f"seed{seed}"] = {**asdict(evaluation), **training}
-        print(f"  seed {seed}: {evaluation.mean:.1f} ± {evaluation.std:.1f} over {args.episodes} episodes")
+        print(f"  seed {seed}: {_summary(evaluation)} over {args.episodes} episodes")
     random_policy = evaluate(None, args.env, args.episodes, seed=10_000)
-    print(f"  random actions: {random_policy.mean:.1f} ± {random_policy.std:.1f}")
+    print(f"  random actions: {_summary(random_policy)}")
     ranked = sorted(finals, key=lambda s: scores[f"seed{s}"]["mean"], reverse=True)
     kept = ranked[: args.keep]
     # The ensemble lies where the oracle looks: <out>/<env>/*.zip and <out>/<env>/checkpoints/.
@@ -230,6 +247,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     (env_dir / "evaluation.json").write_text(json.dumps(record, indent=2) + "\n")
     print(f"ensemble of {len(kept)} in {ensemble_dir}: oracle-server --env {args.env} --expert-dir {args.out}")
     return 0
+
+
+def _summary(evaluation: Evaluation) -> str:
+    text = f"{evaluation.mean:.1f} ± {evaluation.std:.1f}"
+    if evaluation.success_rate is not None:
+        text += f", success {evaluation.success_rate:.0%}"
+    if evaluation.crash_rate is not None:
+        text += f", crashed {evaluation.crash_rate:.0%}"
+    return text
 
 
 def _copy_expert(source: Path, target: Path) -> None:

@@ -12,7 +12,7 @@ from stable_baselines3 import SAC
 from oracle_server.expert_recipes import load_recipes
 from oracle_server.experts import ExpertFiles, load_expert
 from oracle_server.model_card import main as model_card
-from oracle_server.train_experts import REPLAY_BUFFER, train_seed
+from oracle_server.train_experts import REPLAY_BUFFER, evaluate, train_seed
 from oracle_server.train_experts import main as train_experts
 from tests.conftest import TEST_ENV
 
@@ -24,6 +24,13 @@ def test_every_environment_has_a_cited_recipe() -> None:
         assert recipe.algorithm in ("ppo", "sac") and recipe.timesteps > 0 and 0 < recipe.gamma <= 1
         assert recipe.source, f"{recipe.env_id} cites no source"
         recipe.sb3_policy_kwargs()  # activation names resolve
+
+
+def test_highway_evaluations_count_crashes_and_meta_world_ones_successes() -> None:
+    highway = evaluate(None, "highway-fast-v0", episodes=2, seed=0)
+    assert highway.crash_rate is not None and 0 <= highway.crash_rate <= 1 and highway.success_rate is None
+    mujoco = evaluate(None, TEST_ENV, episodes=1, seed=0)
+    assert mujoco.crash_rate is None and mujoco.success_rate is None
 
 
 @pytest.mark.slow
@@ -59,6 +66,15 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
     capsys.readouterr()
     assert train_experts(args) == 0  # resumable: finished seeds are not trained again
     assert capsys.readouterr().out.count("done already") == 2
+
+    capsys.readouterr()
+    assert train_experts([*args, "--evaluate-only", "--episodes", "3"]) == 0  # more episodes, no training
+    out = capsys.readouterr().out
+    assert "done already" not in out and "resuming" not in out
+    again = json.loads((tmp_path / TEST_ENV / "evaluation.json").read_text())
+    assert all(len(e["returns"]) == 3 for e in again["experts"].values()) and len(again["random"]["returns"]) == 3
+    assert again["experts"]["seed0"]["timesteps"] == record["experts"]["seed0"]["timesteps"]
+    assert train_experts([*args, "--evaluate-only", "--seeds", "3"]) == 2, "seed 2 was never trained"
 
     card = tmp_path / "experts.md"
     assert model_card(["--dir", str(tmp_path), "--out", str(card)]) == 0
