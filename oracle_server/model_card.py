@@ -18,6 +18,8 @@ from typing import Any
 from oracle_server.expert_recipes import load_recipes
 from oracle_server.experts import SHIPPED_EXPERT_DIR
 
+RATES = (("success_rate", "success rate"), ("crash_rate", "crash rate"))
+
 
 def _env_section(record: dict[str, Any]) -> list[str]:
     experts = record["experts"]
@@ -32,23 +34,23 @@ def _env_section(record: dict[str, Any]) -> list[str]:
         f"{record['algorithm'].upper()}, {record['timesteps']:,} steps per seed planned, gamma {record['gamma']}, "
         f"evaluated over {record['episodes']} episodes with deterministic actions. Recipe: {record['source']}.",
         "",
-        "| seed | kept | steps | wall time | return mean ± std | success rate | crash rate |",
-        "|---|---|---|---|---|---|---|",
+    ]
+    # Rates only where the environment has them: successes (Meta-World), crashes (highway-env).
+    rates = [(key, label) for key, label in RATES if any(e.get(key) is not None for e in experts.values())]
+    lines += [
+        "| seed | kept | steps | wall time | return mean ± std |" + "".join(f" {label} |" for _, label in rates),
+        "|---|---|---|---|---|" + "---|" * len(rates),
     ]
     for seed, e in sorted(experts.items()):
         lines.append(
             f"| {seed} | {'yes' if seed in kept else 'no'} | {e['timesteps']:,} | {e['wall_s'] / 60:.1f} min "
-            f"| {e['mean']:.1f} ± {e['std']:.1f} | {_rate(e, 'success_rate')} | {_rate(e, 'crash_rate')} |"
+            f"| {e['mean']:.1f} ± {e['std']:.1f} |" + "".join(f" {_rate(e, key)} |" for key, _ in rates)
         )
     lines.append("")
     baseline = record.get("random")
     if baseline is not None:
-        rates = "".join(
-            f", {label} {_rate(baseline, key)}"
-            for key, label in (("success_rate", "success rate"), ("crash_rate", "crash rate"))
-            if baseline.get(key) is not None
-        )
-        lines += [f"Uniformly random actions: {baseline['mean']:.1f} ± {baseline['std']:.1f}{rates}.", ""]
+        shown = "".join(f", {label} {_rate(baseline, key)}" for key, label in RATES if baseline.get(key) is not None)
+        lines += [f"Uniformly random actions: {baseline['mean']:.1f} ± {baseline['std']:.1f}{shown}.", ""]
     if paper_mean is not None:
         ratio = ours / paper_mean
         lines.append(
