@@ -160,7 +160,9 @@ class Series:
     the rest (Zenoh both ways, to compare with the echo)."""
 
 
-PARTS = ("client_encode", "queued_s", "decode_s", "answer_s", "encode_s", "transport", "client_decode")
+SERVER_PARTS = ("queued_s", "decode_s", "answer_s", "encode_s")
+"""The server's own timings, from its reply's attachment."""
+PARTS = ("client_encode", *SERVER_PARTS, "transport", "client_decode")
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
@@ -217,12 +219,12 @@ def measure(
                 series.in_process.append(in_process_s)
                 series.echo.append(echo_s)
                 series.query_bytes, series.reply_bytes = len(payload), reply_size
-                on_server = sum(server[name] for name in ("queued_s", "decode_s", "answer_s", "encode_s"))
+                on_server = {name: server[name] for name in SERVER_PARTS}
                 parts = {
-                    **{name: server[name] for name in ("queued_s", "decode_s", "answer_s", "encode_s")},
+                    **on_server,
                     "client_encode": sent - started,
                     "client_decode": decoded - received,
-                    "transport": (received - sent) - on_server,
+                    "transport": (received - sent) - sum(on_server.values()),
                 }
                 for name, seconds in parts.items():
                     series.parts[name].append(seconds)

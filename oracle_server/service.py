@@ -249,9 +249,10 @@ class AnswererService:
             )
             # Nobody subscribed to feedback/<type>: Zenoh would drop the record, so don't build it
             # (its encoding would compete with the reply's delivery for the cores).
-            publish = self._has_listeners(feedback_type) and self._first_publication(
-                feedback_type, asked.query_id, data
-            )
+            listened = self._has_listeners(feedback_type)
+            if not listened:
+                self.stats.count_record(published=False)
+            publish = listened and self._first_publication(feedback_type, asked.query_id, data)
         except ProtocolError as error:
             self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
             return
@@ -274,10 +275,7 @@ class AnswererService:
         publisher = self._publishers.get(feedback_type)
         # The stubs say bool; zenoh 1.10 returns a MatchingStatus whose `matching` is the bool.
         status: Any = publisher.matching_status if publisher is not None else None
-        listened = bool(getattr(status, "matching", status))
-        if not listened:
-            self.stats.count_record(published=False)
-        return listened
+        return bool(getattr(status, "matching", status))
 
     def _first_publication(self, feedback_type: FeedbackType, query_id: str, reply: bytes) -> bool:
         key = (feedback_type.value, query_id, hashlib.sha1(reply).digest())

@@ -199,16 +199,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.timesteps is not None:
         recipe = ExpertRecipe(**{**asdict(recipe), "timesteps": args.timesteps})
     env_dir = args.out / args.env
-    print(
-        f"{args.env}: {recipe.algorithm.upper()} x {args.seeds} seeds, {recipe.timesteps:,} steps each "
-        f"(at most {args.time_limit:g} min per seed), keeping the best {args.keep}"
-    )
     if args.evaluate_only:
+        print(f"{args.env}: evaluating {args.seeds} trained seeds again, keeping the best {args.keep}")
         finals = {seed: env_dir / "runs" / f"seed{seed}" / "final.zip" for seed in range(args.seeds)}
         if missing := [str(path) for path in finals.values() if not path.is_file()]:
             print(f"oracle-train-experts: nothing to evaluate, no {', '.join(missing)}", file=sys.stderr)
             return 2
     else:
+        print(
+            f"{args.env}: {recipe.algorithm.upper()} x {args.seeds} seeds, {recipe.timesteps:,} steps each "
+            f"(at most {args.time_limit:g} min per seed), keeping the best {args.keep}"
+        )
         finals = {
             seed: train_seed(recipe, seed, env_dir / "runs" / f"seed{seed}", args.time_limit * 60, not args.no_progress)
             for seed in range(args.seeds)
