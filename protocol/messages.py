@@ -369,13 +369,14 @@ class Description:
         ):
             if column.ndim == 0 or len(column) != k:
                 raise ValidationError(f"description.{name}: expected {k} rows (one per cluster id), got {column.shape}")
-        if k and ((ids < 0).any() or (np.diff(ids) <= 0).any()):
+        if k and (ids[0] < 0 or (ids[1:] <= ids[:-1]).any()):
             raise ValidationError("description.cluster_ids: must be non-negative, distinct and ascending")
-        if (sizes < 0).any():
+        if k and sizes.min() < 0:
             raise ValidationError("description.sizes: must be non-negative")
-        # ids are ascending, so a binary search finds each assignment's row (cheaper than setdiff1d).
-        rows = np.minimum(np.searchsorted(ids, assignments), max(k - 1, 0))
-        if len(assignments) and (k == 0 or (ids[rows] != assignments).any()):
+        # ids are ascending, so a binary search finds each assignment's row (cheaper than setdiff1d);
+        # a row past the end means an id above them all.
+        rows = ids.searchsorted(assignments)
+        if len(assignments) and (k == 0 or rows.max() >= k or (ids[rows] != assignments).any()):
             missing = np.setdiff1d(assignments, ids)
             raise ValidationError(f"description: assignments name clusters {missing.tolist()} that are not described")
         for name, value in (

@@ -16,6 +16,9 @@ from oracle_server.train_experts import REPLAY_BUFFER, evaluate, train_seed
 from oracle_server.train_experts import main as train_experts
 from tests.conftest import TEST_ENV
 
+NORMALIZED_ENV = "Walker2d-v5"
+"""An environment whose recipe is PPO with observation normalisation (Hopper's is now SAC without)."""
+
 
 def test_every_environment_has_a_cited_recipe() -> None:
     recipes = load_recipes()
@@ -37,7 +40,7 @@ def test_highway_evaluations_count_crashes_and_meta_world_ones_successes() -> No
 def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     args = [
         "--env",
-        TEST_ENV,
+        NORMALIZED_ENV,
         "--seeds",
         "2",
         "--keep",
@@ -51,12 +54,12 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
         "--no-progress",
     ]
     assert train_experts(args) == 0
-    files = ExpertFiles.find(tmp_path, TEST_ENV)
+    files = ExpertFiles.find(tmp_path, NORMALIZED_ENV)
     assert len(files.experts) == 1 and files.checkpoints, (
         "one kept expert, with its checkpoints, where the oracle looks"
     )
     assert load_expert(files.experts[0]).normalization is not None
-    record = json.loads((tmp_path / TEST_ENV / "evaluation.json").read_text())
+    record = json.loads((tmp_path / NORMALIZED_ENV / "evaluation.json").read_text())
     assert set(record["experts"]) == {"seed0", "seed1"} and len(record["kept"]) == 1
     kept = record["kept"][0]
     assert record["experts"][kept]["mean"] == max(e["mean"] for e in record["experts"].values())
@@ -71,7 +74,7 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert train_experts([*args, "--evaluate-only", "--episodes", "3"]) == 0  # more episodes, no training
     out = capsys.readouterr().out
     assert "done already" not in out and "resuming" not in out
-    again = json.loads((tmp_path / TEST_ENV / "evaluation.json").read_text())
+    again = json.loads((tmp_path / NORMALIZED_ENV / "evaluation.json").read_text())
     assert all(len(e["returns"]) == 3 for e in again["experts"].values()) and len(again["random"]["returns"]) == 3
     assert again["experts"]["seed0"]["timesteps"] == record["experts"]["seed0"]["timesteps"]
     assert train_experts([*args, "--evaluate-only", "--seeds", "3"]) == 2, "seed 2 was never trained"
@@ -79,16 +82,16 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
     card = tmp_path / "experts.md"
     assert model_card(["--dir", str(tmp_path), "--out", str(card)]) == 0
     text = card.read_text()
-    assert f"## {TEST_ENV}" in text and "of the paper (target ≥ 80 %)" in text and "No experts here yet" in text
+    assert f"## {NORMALIZED_ENV}" in text and "of the paper (target ≥ 80 %)" in text and "No experts here yet" in text
     assert "Uniformly random actions:" in text
 
 
 @pytest.mark.slow
 def test_a_time_limited_seed_is_continued_not_taken_as_done(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    base = ["--env", TEST_ENV, "--seeds", "1", "--keep", "1", "--timesteps", "2048", "--episodes", "1"]
+    base = ["--env", NORMALIZED_ENV, "--seeds", "1", "--keep", "1", "--timesteps", "2048", "--episodes", "1"]
     base += ["--out", str(tmp_path), "--no-progress"]
     assert train_experts([*base, "--time-limit", "0.0001"]) == 0
-    record_path = tmp_path / TEST_ENV / "runs" / "seed0" / "training.json"
+    record_path = tmp_path / NORMALIZED_ENV / "runs" / "seed0" / "training.json"
     first = json.loads(record_path.read_text())
     assert first["stopped_by_time_limit"] and first["timesteps"] < 2048
     capsys.readouterr()

@@ -9,6 +9,7 @@ import pytest
 from protocol_testlib import Make
 
 import protocol as p
+from protocol.arrays import check_array
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS
 
 
@@ -332,3 +333,63 @@ def test_cluster_views_of_discrete_descriptions_hold_arrays() -> None:
     (cluster,) = description.clusters
     assert cluster.mean_action.shape == () and float(cluster.mean_action) == 2.5
     assert cluster.mean_observation.shape == (5, 5) and cluster.size == 4
+
+
+@pytest.mark.parametrize("dtype", ["<f4", "<f8", ">f4", ">f8"])
+@pytest.mark.parametrize("size", [1, 7, 5000])
+def test_every_non_finite_value_is_found_wherever_it_is(dtype: str, size: int) -> None:
+    rng = np.random.default_rng(size)
+    finite = (rng.standard_normal(size) * 1e30).astype(dtype)
+    finite[0] = np.finfo(dtype).max  # huge and tiny values are finite: 0 * x is still 0
+    finite[-1] = np.finfo(dtype).smallest_subnormal
+    check_array("x", finite)
+    for bad in (np.nan, np.inf, -np.inf):
+        for where in {0, size // 2, size - 1}:
+            array = finite.copy()
+            array[where] = bad
+            with pytest.raises(p.ValidationError, match="NaN or infinite"):
+                check_array("x", array.reshape(1, -1) if where % 2 else array)
+
+
+def _description(**columns: Any) -> p.Description:
+    base: dict[str, Any] = {
+        "assignments": np.array([0, 2, 2, 5]),
+        "cluster_ids": np.array([0, 2, 5]),
+        "mean_observations": np.zeros((3, 4)),
+        "mean_actions": np.zeros((3, 2)),
+        "rewards": np.array([0.5, -1.0, 2.0]),
+        "sizes": np.array([3, 0, 9]),
+    }
+    return p.Description(**{**base, **columns})
+
+
+@pytest.mark.parametrize(
+    ("columns", "fragment"),
+    [
+        ({"cluster_ids": np.array([0, 5, 2])}, "distinct and ascending"),
+        ({"cluster_ids": np.array([0, 2, 2])}, "distinct and ascending"),
+        ({"cluster_ids": np.array([-1, 2, 5]), "assignments": np.array([2])}, "non-negative"),
+        ({"sizes": np.array([3, -1, 9])}, "description.sizes: must be non-negative"),
+        ({"assignments": np.array([0, 6])}, r"assignments name clusters \[6\]"),
+        ({"assignments": np.array([1, 2])}, r"assignments name clusters \[1\]"),
+        ({"assignments": np.array([-3])}, r"assignments name clusters \[-3\]"),
+        ({"rewards": np.array([0.5, np.nan, 2.0])}, "description.rewards: contains NaN"),
+        ({"sizes": np.array([3, 0])}, "description.sizes: expected 3 rows"),
+    ],
+)
+def test_description_columns_must_agree(columns: dict[str, Any], fragment: str) -> None:
+    with pytest.raises(p.ValidationError, match=fragment):
+        _description(**columns)
+
+
+def test_descriptions_of_no_pairs_and_of_one_cluster() -> None:
+    assert len(_description(assignments=np.zeros(0, np.int64)).cluster_ids) == 3
+    one = _description(
+        assignments=np.array([4, 4]),
+        cluster_ids=np.array([4]),
+        mean_observations=np.zeros((1, 4)),
+        mean_actions=np.zeros((1, 2)),
+        rewards=np.ones(1),
+        sizes=np.ones(1, np.int64),
+    )
+    assert one.reward == 1.0
