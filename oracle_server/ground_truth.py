@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from oracle_server.experts import Expert, load_expert
 from oracle_server.simulator import (
@@ -204,6 +205,7 @@ def _init_worker(env_id: str, expert_paths: list[Path], checkpoint_paths: list[P
     import torch
 
     torch.set_num_threads(1)  # as fast or faster at these sizes, and leaves cores to other workers
+    ThreadpoolController().limit(limits=1)  # numpy's BLAS too: its idle threads would spin on them
     _WORKER = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol)
 
 

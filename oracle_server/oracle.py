@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from oracle_server.calibration import CalibrationSet, RatingBins, ReturnWindow, build_calibration_set
 from oracle_server.clusters import ClusterModel, StateActionClusters
@@ -138,10 +139,13 @@ class Oracle:
         )
         try:
             calibration = load_or_build_calibration(config, pool, files, progress)
-            return cls(config, pool, calibration, answerer_id)
+            oracle = cls(config, pool, calibration, answerer_id)
         except BaseException:
             pool.close()
             raise
+        if config.blas_threads is not None:
+            ThreadpoolController().limit(limits=config.blas_threads)  # process-wide, from now on
+        return oracle
 
     # --- answering ------------------------------------------------------------------------------
 

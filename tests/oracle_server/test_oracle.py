@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from threadpoolctl import ThreadpoolController
 
 from oracle_server.ask import one_query_per_type, random_segments
 from oracle_server.config import OracleConfig
@@ -380,6 +381,19 @@ def test_a_start_that_does_not_restore_is_refused_by_its_item_index(oracle: Orac
     error = _error(oracle, DemonstrationQuery("bad-start", TEST_ENV, starts=(segments[1].start, bad), horizon=5))
     assert error.code is ErrorCode.SEGMENT_DOES_NOT_REPLAY
     assert re.search(r"\bitem 1\b", error.message) and "needs" in error.message
+
+
+def _blas_threads() -> set[int]:
+    return {lib["num_threads"] for lib in ThreadpoolController().info() if lib["user_api"] == "blas"}
+
+
+def test_the_oracle_keeps_its_process_to_one_blas_thread_unless_told_not_to(tmp_path: Path) -> None:
+    assert _blas_threads(), "numpy's BLAS is visible to threadpoolctl"
+    with ThreadpoolController().limit(limits=2):  # restores the suite's own setting afterwards
+        Oracle.create(dataclasses.replace(oracle_config(tmp_path / "a", None), blas_threads=None), "blas-a").close()
+        assert _blas_threads() == {2}, "None leaves the process alone"
+        Oracle.create(oracle_config(tmp_path / "b", None), "blas-b").close()
+        assert _blas_threads() == {1}
 
 
 # --- without experts -----------------------------------------------------------------------------
