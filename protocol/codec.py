@@ -356,7 +356,7 @@ REPLY_CLASSES = tuple(_CODECS[kind][0] for kind in REPLY_KINDS.values())
 
 _ENCODER = msgspec.msgpack.Encoder()
 """Writes the same bytes as ``msgpack.packb(..., use_bin_type=True)`` (the golden-bytes tests hold
-it to that), in a third of the time."""
+it to that), in a third of the time; thread-safe, as the decoder in ``wire_structs``."""
 
 
 def encode(message: Message) -> bytes:

@@ -22,7 +22,7 @@ import numpy as np
 
 from protocol.arrays import WIRE_DTYPES
 from protocol.errors import ErrorCode
-from protocol.limits import MAX_ARRAY_DIMS, MAX_ITEMS, MAX_STRING_LENGTH
+from protocol.limits import MAX_ARRAY_DIMS, MAX_ITEMS
 from protocol.messages import (
     SCHEMA_VERSION,
     Backend,
@@ -51,8 +51,6 @@ from protocol.messages import (
 
 UNSET = msgspec.UNSET
 _Unset = msgspec.UnsetType
-_Items = Annotated[list[Any], msgspec.Meta(max_length=MAX_ITEMS)]
-_Id = Annotated[str, msgspec.Meta(max_length=MAX_STRING_LENGTH)]
 _DTYPES = WIRE_DTYPES
 USABLE = sys.byteorder == "little"
 """Arrays are read in place, which needs a little-endian host; elsewhere the checking decoder runs."""
@@ -321,6 +319,8 @@ def _message(wire: Any) -> Message:
     )
 
 
+# One decoder for all serving threads: msgspec's Encoder and Decoder methods are thread-safe
+# (msgspec pull request #402, in every release since 0.16).
 _DECODER = msgspec.msgpack.Decoder(_WireQueries | _WireReplies | WireError | WireRecord)
 
 
