@@ -320,7 +320,7 @@ def _message(wire: Any) -> Message:
 
 
 # One decoder for all serving threads: msgspec's Encoder and Decoder methods are thread-safe
-# (msgspec pull request #402, in every release since 0.16).
+# (msgspec pull request #402, merged in May 2023, long before the pinned 0.23).
 _DECODER = msgspec.msgpack.Decoder(_WireQueries | _WireReplies | WireError | WireRecord)
 
 
