@@ -90,7 +90,17 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
             **recipe.algorithm_kwargs,
         )
     remaining = recipe.timesteps - model.num_timesteps
-    callback = Checkpoints(run_dir / "checkpoints", max(recipe.timesteps // 10, 1), "step", time.time() + time_limit_s)
+
+    def report(steps: int, rate: float) -> None:
+        print(f"  seed {seed}: checkpoint at {steps:,} steps ({rate:.0f} steps/s)", flush=True)
+
+    callback = Checkpoints(
+        run_dir / "checkpoints",
+        max(recipe.timesteps // 10, 1),
+        "step",
+        time.time() + time_limit_s,
+        report=None if progress_bar else report,  # a log without a progress bar still shows progress
+    )
     started = time.perf_counter()
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False, progress_bar=progress_bar)

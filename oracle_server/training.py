@@ -7,6 +7,7 @@ environments come with their own command (experts-and-environments issue).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -25,20 +26,35 @@ class Checkpoints(BaseCallback):
     ``<directory>/<prefix>_<steps>.zip``; stops training after ``deadline`` (``time.time()``), if given.
     """
 
-    def __init__(self, directory: Path, every: int, prefix: str, deadline: float | None = None) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        every: int,
+        prefix: str,
+        deadline: float | None = None,
+        report: Callable[[int, float], None] | None = None,
+    ) -> None:
+        """``report(steps, steps_per_second)`` is called at each checkpoint (e.g. for a log
+        without a progress bar), the rate counted since this run (or resume) started."""
         super().__init__()
         self.directory, self.every, self.prefix, self.deadline = directory, every, prefix, deadline
+        self.report = report
         self.stopped_by_deadline = False
         self._next = every
+        self._started = (time.perf_counter(), 0)
 
     def _on_training_start(self) -> None:
         # Resumed runs start counting from where they are.
         self._next = (self.num_timesteps // self.every + 1) * self.every
+        self._started = (time.perf_counter(), self.num_timesteps)
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next:
             self._next += self.every
             save_expert(self.model, self.directory / f"{self.prefix}_{self.num_timesteps:09d}.zip")
+            if self.report is not None:
+                since, steps = self._started
+                self.report(self.num_timesteps, (self.num_timesteps - steps) / max(time.perf_counter() - since, 1e-9))
         if self.deadline is not None and time.time() > self.deadline:
             self.stopped_by_deadline = True
             return False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -54,6 +55,9 @@ def test_train_keep_resume_and_card(tmp_path: Path, capsys: pytest.CaptureFixtur
         "--no-progress",
     ]
     assert train_experts(args) == 0
+    assert re.search(r"seed 1: checkpoint at [\d,]+ steps \(\d+ steps/s\)", capsys.readouterr().out), (
+        "without a progress bar, the log still shows progress"
+    )
     files = ExpertFiles.find(tmp_path, NORMALIZED_ENV)
     assert len(files.experts) == 1 and files.checkpoints, (
         "one kept expert, with its checkpoints, where the oracle looks"
