@@ -26,8 +26,9 @@ class OracleConfig:
     n_workers: int = 2
     """Worker processes stepping simulators and experts (0: inline, in the serving process)."""
     blas_threads: int | None = 1
-    """BLAS/OpenMP threads of the process holding the oracle, set process-wide once it is built
-    (calibration runs before, with the default threads). Its numpy work on the query path is
+    """Threads of numpy's BLAS in the process holding the oracle, set process-wide once it is built
+    (calibration runs before, with the default threads; OpenMP's limit applies to the creating
+    thread only). Its numpy work on the query path is
     small (assigning a segment's pairs to k-means centres), and OpenBLAS's threads spin for a while
     after each call, on the cores the simulation workers need: with the default 2 threads,
     description answers took 11-23 ms instead of 6-7 ms in phases of the latency bench. None leaves

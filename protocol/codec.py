@@ -14,6 +14,7 @@ from typing import Any
 
 import msgpack
 import msgspec
+import numpy as np
 
 from protocol import wire_structs
 from protocol.arrays import decode_array, encode_array
@@ -354,7 +355,14 @@ QUERY_CLASSES = tuple(_CODECS[kind][0] for kind in QUERY_KINDS.values())
 REPLY_CLASSES = tuple(_CODECS[kind][0] for kind in REPLY_KINDS.values())
 
 
-_ENCODER = msgspec.msgpack.Encoder()
+def _plain(value: Any) -> Any:
+    """Numpy scalars (in status details) as the Python values msgpack writes."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} cannot travel")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_plain)
 """Writes the same bytes as ``msgpack.packb(..., use_bin_type=True)`` (the golden-bytes tests hold
 it to that), in a third of the time; thread-safe, as the decoder in ``wire_structs``."""
 
@@ -366,7 +374,10 @@ def encode(message: Message) -> bytes:
         ProtocolError: the message is not a protocol message, or encodes to more than
             ``MAX_MESSAGE_BYTES``.
     """
-    data = _ENCODER.encode({"schema": SCHEMA_VERSION, **_to_wire(message)})
+    try:
+        data = _ENCODER.encode({"schema": SCHEMA_VERSION, **_to_wire(message)})
+    except TypeError as error:  # only reachable by a message built around its constructor's checks
+        raise ProtocolError(f"cannot encode {type(message).__name__}: {error}") from None
     if len(data) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"message of {len(data)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")
     return data

@@ -617,6 +617,32 @@ class AnswererStatus:
             raise ValidationError("status.feedback_types: expected FeedbackType values")
         if not isinstance(self.details, dict) or len(self.details) > MAX_STATUS_DETAILS:
             raise ValidationError(f"status.details: expected a map of at most {MAX_STATUS_DETAILS} entries")
+        _check_details("status.details", self.details, depth=0)
+
+
+_DETAIL_SCALARS = (type(None), bool, int, float, str, np.bool_, np.integer, np.floating)
+_MAX_DETAIL_DEPTH = 8
+
+
+def _check_details(name: str, value: object, *, depth: int) -> None:
+    """Status details hold what msgpack carries plainly: nil, bools, numbers, strings, and lists
+    and str-keyed maps of them (numpy scalars are written as their Python values)."""
+    if isinstance(value, _DETAIL_SCALARS):
+        return
+    if depth >= _MAX_DETAIL_DEPTH:
+        raise ValidationError(f"{name}: nested deeper than {_MAX_DETAIL_DEPTH} levels")
+    if isinstance(value, list | tuple):
+        for i, item in enumerate(value):
+            _check_details(f"{name}[{i}]", item, depth=depth + 1)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise ValidationError(f"{name}: keys must be strings, got {type(key).__name__}")
+            _check_details(f"{name}.{key}", item, depth=depth + 1)
+    else:
+        raise ValidationError(
+            f"{name}: {type(value).__name__} cannot travel; use nil, bool, numbers, strings, lists or maps"
+        )
 
 
 Message = Query | Reply | ErrorReply | FeedbackRecord | AnswererStatus

@@ -389,7 +389,7 @@ def _blas_threads() -> set[int]:
 
 def test_the_oracle_keeps_its_process_to_one_blas_thread_unless_told_not_to(tmp_path: Path) -> None:
     assert _blas_threads(), "numpy's BLAS is visible to threadpoolctl"
-    with ThreadpoolController().limit(limits=2):  # restores the suite's own setting afterwards
+    with ThreadpoolController().limit(limits=2):  # afterwards, back to what the process had
         Oracle.create(dataclasses.replace(oracle_config(tmp_path / "a", None), blas_threads=None), "blas-a").close()
         assert _blas_threads() == {2}, "None leaves the process alone"
         Oracle.create(oracle_config(tmp_path / "b", None), "blas-b").close()

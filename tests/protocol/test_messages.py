@@ -393,3 +393,18 @@ def test_descriptions_of_no_pairs_and_of_one_cluster() -> None:
         sizes=np.ones(1, np.int64),
     )
     assert one.reward == 1.0
+
+
+def test_status_details_hold_plain_values_and_numpy_scalars_travel_as_python_ones() -> None:
+    details = {"n": np.int64(3), "gamma": np.float32(0.5), "latency": {"rating": [0.1, None, True, "x"]}}
+    status = p.AnswererStatus("a1", "Hopper-v5", (), started_at=0.0, details=details)
+    assert p.decode(p.encode(status)).details == {"n": 3, "gamma": 0.5, "latency": {"rating": [0.1, None, True, "x"]}}
+    for bad, fragment in (
+        ({"when": object()}, "status.details.when: object cannot travel"),
+        ({"ids": {1, 2}}, "set cannot travel"),
+        ({"raw": b"x"}, "bytes cannot travel"),
+        ({"m": {1: 2}}, "status.details.m: keys must be strings"),
+        ({"deep": [[[[[[[[[1]]]]]]]]]}, "nested deeper than 8"),
+    ):
+        with pytest.raises(p.ValidationError, match=fragment):
+            p.AnswererStatus("a1", "Hopper-v5", (), started_at=0.0, details=bad)

@@ -118,3 +118,13 @@ def test_records_inside_records_and_schemas_inside_records_are_refused() -> None
     wire = to_wire(record)
     wire["query"] = copy.deepcopy(wire)
     assert not _agree(msgpack.packb(wire, use_bin_type=True))
+
+
+def test_a_repeated_key_keeps_its_last_value_on_both_paths() -> None:
+    """Repeated keys are not defined by the spec (§ 3.1); the reference decoder's two paths agree."""
+    message = p.RatingReply("q-1", "a1", (3,))
+    packer = msgpack.Packer(use_bin_type=True)
+    pairs = [*to_wire(message).items(), ("answerer", "a2")]
+    data = packer.pack_map_header(len(pairs)) + b"".join(packer.pack(k) + packer.pack(v) for k, v in pairs)
+    assert _agree(data)
+    assert p.decode(data) == p.RatingReply("q-1", "a2", (3,))
