@@ -60,6 +60,10 @@ REPLAY_BUFFER = "replay_buffer.pkl"
 """Where an off-policy seed stopped by the time limit keeps its replay buffer for the next run."""
 
 
+class RunMismatch(Exception):
+    """A seed's run directory holds checkpoints of another algorithm than the recipe's."""
+
+
 def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
     """Train one seed to ``recipe.timesteps`` or the time limit; return its final model."""
     final = run_dir / "final.zip"
@@ -73,7 +77,17 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
     algorithm = ALGORITHMS[recipe.algorithm]
     buffer_path = run_dir / REPLAY_BUFFER
     if checkpoints:
-        model = algorithm.load(checkpoints[-1], env=venv, device="cpu")
+        trained_with = previous.get("algorithm", recipe.algorithm)
+        try:
+            if trained_with != recipe.algorithm:
+                raise ValueError(f"its training.json says {trained_with.upper()}")
+            model = algorithm.load(checkpoints[-1], env=venv, device="cpu")
+        except Exception as error:  # SB3 says e.g. "'ActorCriticPolicy' object has no attribute 'actor'"
+            venv.close()
+            raise RunMismatch(
+                f"{run_dir}: cannot continue {checkpoints[-1].name} with the recipe's {recipe.algorithm.upper()} "
+                f"({error}); it was trained with another recipe. Move {run_dir.parent.parent} aside to start afresh."
+            ) from None
         _restore_normalization(venv, checkpoints[-1])
         print(f"  seed {seed}: resuming from {checkpoints[-1].name} ({model.num_timesteps:,} steps)")
         if isinstance(model, OffPolicyAlgorithm) and buffer_path.is_file():
@@ -117,6 +131,7 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
     (run_dir / "training.json").write_text(
         json.dumps(
             {
+                "algorithm": recipe.algorithm,
                 "timesteps": int(model.num_timesteps),
                 "wall_s": float(previous.get("wall_s", 0.0)) + time.perf_counter() - started,
                 "stopped_by_time_limit": callback.stopped_by_deadline,
@@ -220,10 +235,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{args.env}: {recipe.algorithm.upper()} x {args.seeds} seeds, {recipe.timesteps:,} steps each "
             f"(at most {args.time_limit:g} min per seed), keeping the best {args.keep}"
         )
-        finals = {
-            seed: train_seed(recipe, seed, env_dir / "runs" / f"seed{seed}", args.time_limit * 60, not args.no_progress)
-            for seed in range(args.seeds)
-        }
+        try:
+            finals = {
+                seed: train_seed(
+                    recipe, seed, env_dir / "runs" / f"seed{seed}", args.time_limit * 60, not args.no_progress
+                )
+                for seed in range(args.seeds)
+            }
+        except RunMismatch as error:
+            print(f"oracle-train-experts: {error}", file=sys.stderr)
+            return 2
     scores: dict[str, Any] = {}
     for seed, path in finals.items():
         evaluation = evaluate(path, args.env, args.episodes, seed=10_000 + seed)

@@ -13,7 +13,7 @@ from stable_baselines3 import SAC
 from oracle_server.expert_recipes import load_recipes
 from oracle_server.experts import ExpertFiles, load_expert
 from oracle_server.model_card import main as model_card
-from oracle_server.train_experts import REPLAY_BUFFER, evaluate, train_seed
+from oracle_server.train_experts import REPLAY_BUFFER, RunMismatch, evaluate, train_seed
 from oracle_server.train_experts import main as train_experts
 from tests.conftest import TEST_ENV
 
@@ -129,3 +129,19 @@ def test_a_time_limited_sac_seed_keeps_its_replay_buffer(tmp_path: Path, capsys:
     assert not buffer.is_file(), "a finished seed drops it"
     record = json.loads((run_dir / "training.json").read_text())
     assert record["timesteps"] >= 3000 and not record["stopped_by_time_limit"]
+
+
+@pytest.mark.slow
+def test_a_run_of_another_algorithm_is_not_continued(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["--env", NORMALIZED_ENV, "--seeds", "1", "--timesteps", "4096", "--out", str(tmp_path), "--no-progress"]
+    assert train_experts([*base, "--time-limit", "0.0001"]) == 0  # a PPO seed, stopped early: resumable
+    record_path = tmp_path / NORMALIZED_ENV / "runs" / "seed0" / "training.json"
+    assert json.loads(record_path.read_text())["algorithm"] == "ppo"
+    sac = replace(load_recipes()[NORMALIZED_ENV], algorithm="sac", n_envs=1, algorithm_kwargs={}, policy_kwargs={})
+    with pytest.raises(RunMismatch, match=r"its training\.json says PPO.*Move .* aside"):
+        train_seed(sac, 0, record_path.parent, time_limit_s=60, progress_bar=False)
+    record = json.loads(record_path.read_text())
+    del record["algorithm"]  # as runs written before the record named it
+    record_path.write_text(json.dumps(record))
+    with pytest.raises(RunMismatch, match=r"cannot continue step_.* with the recipe's SAC"):
+        train_seed(sac, 0, record_path.parent, time_limit_s=60, progress_bar=False)
