@@ -32,7 +32,8 @@ def _env_section(record: dict[str, Any]) -> list[str]:
         f"## {record['env_id']}",
         "",
         f"{record['algorithm'].upper()}, {record['timesteps']:,} steps per seed planned, gamma {record['gamma']}, "
-        f"evaluated over {record['episodes']} episodes with deterministic actions. Recipe: {record['source'].rstrip('.')}.",
+        f"evaluated over {record['episodes']} episodes with deterministic actions. "
+        f"Recipe: {record['source'].rstrip('.')}.",
         "",
     ]
     # Rates only where the environment has them: successes (Meta-World), crashes (highway-env).
