@@ -28,11 +28,11 @@ class OracleConfig:
     blas_threads: int | None = 1
     """Threads of numpy's BLAS in the process holding the oracle, set process-wide once it is built
     (calibration runs before, with the default threads; OpenMP's limit applies to the creating
-    thread only). Its numpy work on the query path is
-    small (assigning a segment's pairs to k-means centres), and OpenBLAS's threads spin for a while
-    after each call, on the cores the simulation workers need: with the default 2 threads,
-    description answers took 11-23 ms instead of 6-7 ms in phases of the latency bench. None leaves
-    the process's setting alone (for an oracle embedded in a process that needs its threads)."""
+    thread only). Its numpy work on the query path is small (assigning a segment's pairs to k-means
+    centres), and OpenBLAS's threads spin for a while after each call, on the cores the simulation
+    workers need: with the default 2 threads, description answers took 11-23 ms instead of 6-7 ms
+    in phases of the latency bench. None leaves the process's setting alone (for an oracle embedded
+    in a process that needs its threads)."""
     segment_length: int = 50
     """Length of calibration segments (the paper's maximum segment length)."""
     calibration_steps: int = 2000

@@ -305,7 +305,7 @@ class Oracle:
         model = self.clusters.model
         true_rewards = model.mean_rewards()
         populated = true_rewards[model.counts > 0]
-        low, high = float(populated.min()), float(populated.max())  # cluster_reward_range, computed once
+        low, high = self.cluster_reward_range(model)
         perturbed: dict[int, float] = {}
 
         def judged(i: int) -> float:

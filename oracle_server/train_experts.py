@@ -77,17 +77,21 @@ def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: flo
     algorithm = ALGORITHMS[recipe.algorithm]
     buffer_path = run_dir / REPLAY_BUFFER
     if checkpoints:
-        trained_with = previous.get("algorithm", recipe.algorithm)
+
+        def mismatch(why: object) -> RunMismatch:
+            venv.close()
+            return RunMismatch(
+                f"{run_dir}: cannot continue {checkpoints[-1].name} with the recipe's {recipe.algorithm.upper()} "
+                f"({why}); it was trained with another recipe. Move {run_dir.parent.parent} aside to start afresh."
+            )
+
+        trained_with = previous.get("algorithm", recipe.algorithm)  # runs before it was recorded: try
+        if trained_with != recipe.algorithm:
+            raise mismatch(f"its training.json says {trained_with.upper()}")
         try:
-            if trained_with != recipe.algorithm:
-                raise ValueError(f"its training.json says {trained_with.upper()}")
             model = algorithm.load(checkpoints[-1], env=venv, device="cpu")
         except Exception as error:  # SB3 says e.g. "'ActorCriticPolicy' object has no attribute 'actor'"
-            venv.close()
-            raise RunMismatch(
-                f"{run_dir}: cannot continue {checkpoints[-1].name} with the recipe's {recipe.algorithm.upper()} "
-                f"({error}); it was trained with another recipe. Move {run_dir.parent.parent} aside to start afresh."
-            ) from None
+            raise mismatch(error) from None
         _restore_normalization(venv, checkpoints[-1])
         print(f"  seed {seed}: resuming from {checkpoints[-1].name} ({model.num_timesteps:,} steps)")
         if isinstance(model, OffPolicyAlgorithm) and buffer_path.is_file():

@@ -51,7 +51,6 @@ from protocol.messages import (
 
 UNSET = msgspec.UNSET
 _Unset = msgspec.UnsetType
-_DTYPES = WIRE_DTYPES
 USABLE = sys.byteorder == "little"
 """Arrays are read in place, which needs a little-endian host; elsewhere the checking decoder runs."""
 
@@ -61,7 +60,7 @@ class _Map(msgspec.Struct, forbid_unknown_fields=True, gc=False, kw_only=True):
 
 
 class WireArray(_Map):
-    dtype: Literal["<f4", "<f8", "<i4", "<i8"]
+    dtype: Literal["<f4", "<f8", "<i4", "<i8"]  # WIRE_DTYPES' keys (a test holds them equal)
     shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=MAX_ARRAY_DIMS)]
     data: bytes
 
@@ -208,7 +207,7 @@ class WireRecord(_Message, tag="feedback.record", kw_only=True):
 def _array(wire: WireArray) -> np.ndarray:
     # frombuffer refuses a byte count that is not a whole number of elements, reshape one that
     # does not fit the shape: either raises, and the checking decoder then says which it was.
-    return np.frombuffer(wire.data, _DTYPES[wire.dtype]).reshape(wire.shape)
+    return np.frombuffer(wire.data, WIRE_DTYPES[wire.dtype]).reshape(wire.shape)
 
 
 def _optional_array(wire: WireArray | msgspec.UnsetType) -> np.ndarray | None:

@@ -9,13 +9,15 @@ from __future__ import annotations
 import copy
 import random
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, get_args
 
 import msgpack
+import msgspec
 import pytest
 
 import protocol as p
 from protocol import wire_structs
+from protocol.arrays import WIRE_DTYPES
 from protocol.codec import _checked_decode
 from tests.protocol.protocol_testlib import MESSAGES, assert_same, pack, to_wire
 
@@ -128,3 +130,8 @@ def test_a_repeated_key_keeps_its_last_value_on_both_paths() -> None:
     data = packer.pack_map_header(len(pairs)) + b"".join(packer.pack(k) + packer.pack(v) for k, v in pairs)
     assert _agree(data)
     assert p.decode(data) == p.RatingReply("q-1", "a2", (3,))
+
+
+def test_the_fast_path_knows_exactly_the_wire_dtypes() -> None:
+    (dtype,) = [f.type for f in msgspec.structs.fields(wire_structs.WireArray) if f.name == "dtype"]
+    assert set(get_args(dtype)) == set(WIRE_DTYPES)
