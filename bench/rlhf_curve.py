@@ -1,9 +1,9 @@
 """Learning curves on Hopper-v5 with PPO: the true reward, each single feedback type, and the mix.
 
 Every configuration runs with the same seeds and steps, one ``learner-client`` process at a time,
-each against a fresh ``oracle-server`` (the Hopper experts of ``--expert-dir``; its rating window
-and clusters move with what it is asked, so a shared one would make runs depend on their order;
-only the calibration set, which depends on the experts alone, is reused from a cache):
+each against a fresh ``oracle-server`` (the shipped Hopper experts, or those of ``--expert-dir``; its
+rating window and clusters move with what it is asked, so a shared one would make runs depend on
+their order; only the calibration set, which depends on the experts alone, is reused from a cache):
 
 - ``true``: PPO on the environment's reward (also the speed baseline);
 - one run per feedback type, the whole budget on that type;
@@ -13,7 +13,7 @@ Targets (issue 4): the best single type reaches >= 80 % of the true-reward retur
 the mix >= the best single type, and the mix's env-steps/s >= 0.7x the true-reward run's (same
 seed, same machine, one after the other). Writes ``<out>.json``, ``<out>.md`` and ``<out>.png``.
 
-Run:  python bench/rlhf_curve.py --expert-dir expert_training --timesteps 200000 --seeds 0,1
+Run:  python bench/rlhf_curve.py --timesteps 200000 --seeds 0,1
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ def start_oracle(args: argparse.Namespace, run_dir: Path) -> tuple[subprocess.Po
     except BaseException:
         server.kill()
         raise
-    if not cached.is_file():
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(state_dir / args.env / "calibration.npz", cached)
+    # Copied back every time: an oracle whose experts changed rebuilt a stale cache (its fingerprint).
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(state_dir / args.env / "calibration.npz", cached)
     return server, endpoint
 
 
@@ -142,7 +142,9 @@ def report(results: dict[str, list[dict[str, object]]], runs_dir: Path, args: ar
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Hopper-v5")
-    parser.add_argument("--expert-dir", type=Path, default=Path("expert_training"))
+    parser.add_argument(
+        "--expert-dir", type=Path, default=None, help="experts to use instead of the shipped ones (oracle default)"
+    )
     parser.add_argument("--timesteps", type=int, default=200_000)
     parser.add_argument("--budget", type=int, default=1000)
     parser.add_argument("--seeds", type=lambda s: [int(v) for v in s.split(",")], default=[0, 1])
