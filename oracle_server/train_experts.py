@@ -7,15 +7,19 @@ skipped, an interrupted one continues from its latest checkpoint. Bounded: ``--t
 per seed stops training and keeps what was reached. Then every final model is evaluated over
 ``--episodes`` episodes and the best ``--keep`` become the ensemble under
 ``<out>/<env>/`` in the layout the oracle loads; ``evaluation.json`` records every score.
+``--seed N`` trains that one seed and leaves the ensemble alone, so that seeds can train in
+separate processes (one per core); ``--evaluate-only`` then picks the ensemble from all of them.
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -64,8 +68,31 @@ class RunMismatch(Exception):
     """A seed's run directory holds checkpoints of another algorithm than the recipe's."""
 
 
+class RunBusy(Exception):
+    """Another process is training this seed (two would overwrite each other's checkpoints and buffer)."""
+
+
+@contextmanager
+def _run_lock(run_dir: Path) -> Iterator[None]:
+    """Hold ``run_dir/.lock`` while training: a second process on the same seed is refused, not raced.
+    The OS drops the lock when its process dies, so a killed run never leaves a stale one."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / ".lock").open("w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            busy = f"{run_dir} is being trained by another process; wait for it or train another --seed"
+            raise RunBusy(busy) from None
+        yield
+
+
 def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
     """Train one seed to ``recipe.timesteps`` or the time limit; return its final model."""
+    with _run_lock(run_dir):
+        return _train_seed(recipe, seed, run_dir, time_limit_s, progress_bar)
+
+
+def _train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
     final = run_dir / "final.zip"
     previous = _training_record(run_dir)
     if final.is_file() and not previous.get("stopped_by_time_limit", False):
@@ -209,6 +236,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--env", required=True)
     parser.add_argument("--seeds", type=int, default=5, help="seeds to train (the paper keeps the best 4 of 5)")
     parser.add_argument("--keep", type=int, default=4, help="best experts kept in the ensemble")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="train only this seed and leave the ensemble as it is (one process per core); "
+        "then pick the ensemble with --evaluate-only --seeds K",
+    )
     parser.add_argument("--out", type=Path, default=Path("expert_training"), help="training runs and the ensemble")
     parser.add_argument("--time-limit", type=float, default=20.0, help="minutes of training per seed at most")
     parser.add_argument("--timesteps", type=int, default=None, help="override the recipe's timesteps")
@@ -220,6 +254,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="train nothing: evaluate each seed's last model again (e.g. with more --episodes), re-pick the ensemble",
     )
     args = parser.parse_args(argv)
+    if args.seed is not None and (args.evaluate_only or args.seed < 0):
+        parser.error("--seed takes a seed >= 0 to train; --evaluate-only evaluates --seeds K seeds 0..K-1")
     recipes = load_recipes()
     if args.env not in recipes:
         print(f"oracle-train-experts: no recipe for {args.env!r}; known: {', '.join(recipes)}", file=sys.stderr)
@@ -235,20 +271,30 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"oracle-train-experts: nothing to evaluate, no {', '.join(missing)}", file=sys.stderr)
             return 2
     else:
+        seeds = range(args.seeds) if args.seed is None else [args.seed]
         print(
-            f"{args.env}: {recipe.algorithm.upper()} x {args.seeds} seeds, {recipe.timesteps:,} steps each "
-            f"(at most {args.time_limit:g} min per seed), keeping the best {args.keep}"
+            f"{args.env}: {recipe.algorithm.upper()} x {len(seeds)} seeds, {recipe.timesteps:,} steps each "
+            f"(at most {args.time_limit:g} min per seed), "
+            + (f"keeping the best {args.keep}" if args.seed is None else f"seed {args.seed} only")
         )
         try:
             finals = {
                 seed: train_seed(
                     recipe, seed, env_dir / "runs" / f"seed{seed}", args.time_limit * 60, not args.no_progress
                 )
-                for seed in range(args.seeds)
+                for seed in seeds
             }
-        except RunMismatch as error:
+        except (RunMismatch, RunBusy) as error:
             print(f"oracle-train-experts: {error}", file=sys.stderr)
             return 2
+        if args.seed is not None:
+            evaluation = evaluate(finals[args.seed], args.env, args.episodes, seed=10_000 + args.seed)
+            print(f"  seed {args.seed}: {_summary(evaluation)} over {args.episodes} episodes")
+            print(
+                f"the ensemble in {env_dir} is unchanged; pick it from every trained seed with: "
+                f"oracle-train-experts --env {args.env} --evaluate-only --seeds K --keep {args.keep} --out {args.out}"
+            )
+            return 0
     scores: dict[str, Any] = {}
     for seed, path in finals.items():
         evaluation = evaluate(path, args.env, args.episodes, seed=10_000 + seed)

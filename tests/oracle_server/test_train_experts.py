@@ -13,7 +13,7 @@ from stable_baselines3 import SAC
 from oracle_server.expert_recipes import load_recipes
 from oracle_server.experts import ExpertFiles, load_expert
 from oracle_server.model_card import main as model_card
-from oracle_server.train_experts import REPLAY_BUFFER, RunMismatch, evaluate, train_seed
+from oracle_server.train_experts import REPLAY_BUFFER, RunMismatch, _run_lock, evaluate, train_seed
 from oracle_server.train_experts import main as train_experts
 from tests.conftest import TEST_ENV
 
@@ -145,3 +145,32 @@ def test_a_run_of_another_algorithm_is_not_continued(tmp_path: Path, capsys: pyt
     record_path.write_text(json.dumps(record))
     with pytest.raises(RunMismatch, match=r"cannot continue step_.* with the recipe's SAC"):
         train_seed(sac, 0, record_path.parent, time_limit_s=60, progress_bar=False)
+
+
+@pytest.mark.slow
+def test_one_chosen_seed_trains_alone_leaving_the_ensemble(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["--env", NORMALIZED_ENV, "--timesteps", "2048", "--episodes", "1", "--out", str(tmp_path), "--no-progress"]
+    env_dir = tmp_path / NORMALIZED_ENV
+    assert train_experts([*base, "--seed", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "seed 1 only" in out and "ensemble in" in out and "unchanged" in out and "--evaluate-only" in out
+    assert (env_dir / "runs" / "seed1" / "final.zip").is_file() and not (env_dir / "runs" / "seed0").exists()
+    assert not list(env_dir.glob("*.zip")) and not (env_dir / "evaluation.json").exists(), "no ensemble picked"
+    assert train_experts([*base, "--seed", "0"]) == 0  # as a second process would, on the other core
+    assert train_experts([*base, "--evaluate-only", "--seeds", "2", "--keep", "1"]) == 0
+    record = json.loads((env_dir / "evaluation.json").read_text())
+    assert set(record["experts"]) == {"seed0", "seed1"} and len(record["kept"]) == 1
+    assert len(ExpertFiles.find(tmp_path, NORMALIZED_ENV).experts) == 1
+    with pytest.raises(SystemExit):
+        train_experts([*base, "--seed", "0", "--evaluate-only"])
+
+
+def test_a_seed_training_in_another_process_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / TEST_ENV / "runs" / "seed0"
+    with _run_lock(run_dir):  # flock conflicts between open files, in one process as across two
+        code = train_experts(["--env", TEST_ENV, "--seeds", "1", "--out", str(tmp_path), "--no-progress"])
+        assert code == 2
+        assert "seed0 is being trained by another process" in capsys.readouterr().err
+        assert not (run_dir / "checkpoints").exists(), "nothing of the run was touched"
+    with _run_lock(run_dir):
+        pass  # released with the first holder: a killed run leaves no stale lock either
