@@ -3,6 +3,7 @@ bad behaviour with better behaviour and demonstrates from the given state."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -30,13 +31,35 @@ def test_the_oracle_takes_the_shipped_experts_by_default() -> None:
     assert demo_expert_dir("Hopper-v5", Path("mine")) == Path("mine")
 
 
-def test_every_shipped_environment_has_experts_checkpoints_and_a_record() -> None:
-    assert "Hopper-v5" in SHIPPED
+def test_every_environment_ships_experts_checkpoints_and_a_record() -> None:
+    missing = sorted(set(ENV_IDS) - set(SHIPPED))
+    assert not missing, f"no shipped experts for {missing}"
     for env in SHIPPED:
         files = ExpertFiles.find(SHIPPED_EXPERT_DIR, env)
         assert all(p.name.endswith(".policy.npz") for p in (*files.experts, *files.checkpoints)), "arrays only"
         assert files.checkpoints, f"{env}: checkpoints of rising quality for the calibration set"
         assert (SHIPPED_EXPERT_DIR / env / "evaluation.json").is_file()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_shipped_experts_meet_their_targets(env_id: str) -> None:
+    """MuJoCo: the kept experts' mean return is >= 80 % of the paper's best four. highway-env and
+    Meta-World (no scores in the paper): each expert beats uniformly random actions by more than two
+    standard errors of the difference in mean return, and crashes less (highway) or succeeds in at
+    least half the episodes where random actions never do (Meta-World)."""
+    record = json.loads((SHIPPED_EXPERT_DIR / env_id / "evaluation.json").read_text())
+    kept = [record["experts"][seed] for seed in record["kept"]]
+    ours, random = float(np.mean([e["mean"] for e in kept])), record["random"]
+    if paper := record["paper_expert_scores"]:
+        assert ours >= 0.8 * float(np.mean(paper[:4])), f"{env_id}: {ours:.1f} vs the paper's {paper[:4]}"
+        return
+    for expert in kept:
+        standard_error = np.sqrt(sum(np.var(r, ddof=1) / len(r) for r in (expert["returns"], random["returns"])))
+        assert expert["mean"] - random["mean"] > 2 * standard_error, f"{env_id}: {expert['mean']:.1f} vs {random}"
+        if random["crash_rate"] is not None:
+            assert expert["crash_rate"] < random["crash_rate"], f"{env_id}: crashes as often as random actions"
+        if random["success_rate"] is not None:
+            assert expert["success_rate"] >= 0.5 and random["success_rate"] == 0, f"{env_id}: {expert['success_rate']}"
 
 
 @pytest.mark.slow
