@@ -21,13 +21,20 @@ from oracle_server.experts import SHIPPED_EXPERT_DIR
 RATES = (("success_rate", "success rate"), ("crash_rate", "crash rate"))
 
 
+def ensemble_and_paper_means(record: dict[str, Any]) -> tuple[float, float | None]:
+    """The kept experts' mean return and the mean of the paper's best four (None: no paper scores),
+    from one ``evaluation.json``: the two figures the 80 % target compares."""
+    kept_means = [record["experts"][seed]["mean"] for seed in record["kept"]]
+    paper = (record.get("paper_expert_scores") or [])[:4]
+    ours = sum(kept_means) / len(kept_means) if kept_means else float("nan")
+    return ours, (sum(paper) / len(paper) if paper else None)
+
+
 def _env_section(record: dict[str, Any]) -> list[str]:
     experts = record["experts"]
     kept = set(record["kept"])
     paper = record.get("paper_expert_scores") or []
-    kept_means = [experts[s]["mean"] for s in sorted(kept)]
-    ours = sum(kept_means) / len(kept_means) if kept_means else float("nan")
-    paper_mean = sum(paper[:4]) / len(paper[:4]) if paper else None
+    ours, paper_mean = ensemble_and_paper_means(record)
     lines = [
         f"## {record['env_id']}",
         "",

@@ -23,7 +23,7 @@ import numpy as np
 
 from oracle_server.experts import ALGORITHMS, SHIPPED_EXPERT_DIR, ObsNormalization, normalization_path
 from oracle_server.policy_file import POLICY_SUFFIX, export_policy
-from oracle_server.train_experts import evaluate
+from oracle_server.train_experts import EVALUATION_SEED, evaluate
 
 
 def ship(source: Path, target: Path, algorithm: str) -> int:
@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         name = checkpoint.name.removesuffix(".zip")
         total += ship(checkpoint, out / "checkpoints" / f"{name}{POLICY_SUFFIX}", algorithm)
     if "random" not in record:  # trained before random baselines were recorded
-        record["random"] = asdict(evaluate(None, args.env, int(record["episodes"]), seed=10_000))
+        record["random"] = asdict(evaluate(None, args.env, int(record["episodes"]), seed=EVALUATION_SEED))
         record_path.write_text(json.dumps(record, indent=2) + "\n")
     (out / "evaluation.json").write_text(json.dumps(record, indent=2) + "\n")
     print(f"{args.env}: {len(kept)} experts and {len(chosen)} checkpoints in {out} ({total / 1e6:.2f} MB)")

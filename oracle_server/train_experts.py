@@ -180,6 +180,11 @@ def _training_record(run_dir: Path) -> dict[str, Any]:
     return dict(json.loads(path.read_text())) if path.is_file() else {}
 
 
+EVALUATION_SEED = 10_000
+"""Seed k's evaluation episodes start at ``EVALUATION_SEED + k``, far from the training seeds; the
+random-action baseline's at ``EVALUATION_SEED``."""
+
+
 @dataclass(frozen=True)
 class Evaluation:
     """Scores of one policy over several episodes (deterministic actions)."""
@@ -288,8 +293,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"oracle-train-experts: {error}", file=sys.stderr)
             return 2
         if args.seed is not None:
-            evaluation = evaluate(finals[args.seed], args.env, args.episodes, seed=10_000 + args.seed)
-            print(f"  seed {args.seed}: {_summary(evaluation)} over {args.episodes} episodes")
+            _evaluate_seed(finals[args.seed], args.env, args.episodes, args.seed)
             print(
                 f"the ensemble in {env_dir} is unchanged; pick it from every trained seed with: "
                 f"oracle-train-experts --env {args.env} --evaluate-only --seeds K --keep {args.keep} --out {args.out}"
@@ -297,11 +301,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
     scores: dict[str, Any] = {}
     for seed, path in finals.items():
-        evaluation = evaluate(path, args.env, args.episodes, seed=10_000 + seed)
+        evaluation = _evaluate_seed(path, args.env, args.episodes, seed)
         training = json.loads((path.parent / "training.json").read_text())
         scores[f"seed{seed}"] = {**asdict(evaluation), **training}
-        print(f"  seed {seed}: {_summary(evaluation)} over {args.episodes} episodes")
-    random_policy = evaluate(None, args.env, args.episodes, seed=10_000)
+    random_policy = evaluate(None, args.env, args.episodes, seed=EVALUATION_SEED)
     print(f"  random actions: {_summary(random_policy)}")
     ranked = sorted(finals, key=lambda s: scores[f"seed{s}"]["mean"], reverse=True)
     kept = ranked[: args.keep]
@@ -329,6 +332,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     (env_dir / "evaluation.json").write_text(json.dumps(record, indent=2) + "\n")
     print(f"ensemble of {len(kept)} in {ensemble_dir}: oracle-server --env {args.env} --expert-dir {args.out}")
     return 0
+
+
+def _evaluate_seed(model_path: Path, env_id: str, episodes: int, seed: int) -> Evaluation:
+    """Seed ``seed``'s model over its evaluation episodes, with the score printed to the log."""
+    evaluation = evaluate(model_path, env_id, episodes, seed=EVALUATION_SEED + seed)
+    print(f"  seed {seed}: {_summary(evaluation)} over {episodes} episodes")
+    return evaluation
 
 
 def _summary(evaluation: Evaluation) -> str:

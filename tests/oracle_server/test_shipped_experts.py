@@ -15,6 +15,7 @@ from oracle_server.config import OracleConfig
 from oracle_server.envs import ENV_IDS
 from oracle_server.experts import SHIPPED_EXPERT_DIR, ExpertFiles, demo_expert_dir
 from oracle_server.ground_truth import discounted_return
+from oracle_server.model_card import ensemble_and_paper_means
 from oracle_server.oracle import Oracle
 from oracle_server.simulator import make_simulator, replay
 from protocol import CorrectionQuery, CorrectionReply, DemonstrationQuery, DemonstrationReply
@@ -48,11 +49,11 @@ def test_shipped_experts_meet_their_targets(env_id: str) -> None:
     standard errors of the difference in mean return, and crashes less (highway) or succeeds in at
     least half the episodes where random actions never do (Meta-World)."""
     record = json.loads((SHIPPED_EXPERT_DIR / env_id / "evaluation.json").read_text())
-    kept = [record["experts"][seed] for seed in record["kept"]]
-    ours, random = float(np.mean([e["mean"] for e in kept])), record["random"]
-    if paper := record["paper_expert_scores"]:
-        assert ours >= 0.8 * float(np.mean(paper[:4])), f"{env_id}: {ours:.1f} vs the paper's {paper[:4]}"
+    ours, paper_mean = ensemble_and_paper_means(record)  # the figures the model card prints
+    if paper_mean is not None:
+        assert ours >= 0.8 * paper_mean, f"{env_id}: {ours:.1f} vs the paper's {paper_mean:.1f}"
         return
+    kept, random = [record["experts"][seed] for seed in record["kept"]], record["random"]
     for expert in kept:
         standard_error = np.sqrt(sum(np.var(r, ddof=1) / len(r) for r in (expert["returns"], random["returns"])))
         assert expert["mean"] - random["mean"] > 2 * standard_error, f"{env_id}: {expert['mean']:.1f} vs {random}"
