@@ -35,8 +35,8 @@ def held_out_correlations(joint_reward: JointReward, held_out: list[RecordedSegm
     observations = np.concatenate([s.segment.observations for s in held_out])
     actions = np.concatenate([s.segment.actions for s in held_out])
     true = np.concatenate([s.true_rewards for s in held_out])
-    z, variance = joint_reward.standardised(observations, actions, update=False)
-    joint = joint_reward.shifted(combine(z, variance, joint_reward.combination))
+    z, variance, gates = joint_reward.scored(observations, actions, update=False)
+    joint = joint_reward.shifted(combine(z, variance, joint_reward.combination, gates))
     starts = np.cumsum([0, *(len(s.segment) for s in held_out)])[:-1]
     result = {
         "step": _pearson(joint, true),
@@ -162,6 +162,8 @@ class FeedbackCallback(BaseCallback):
         self.logger.record("reward/version", self.joint_reward.version)
         for name, value in stats.correlation.items():
             self.logger.record(f"reward/corr_{name}", value)
+        for name, value in stats.quality.items():
+            self.logger.record(f"reward/quality_{name}", value)
         scoring = self.reward_env.reward_seconds if self.reward_env is not None else 0.0
         self.logger.record("learner/reward_scoring_s", scoring)
         self.logger.record("learner/relabel_s", self.relabel_s)

@@ -3,7 +3,8 @@
 Start an answerer first (``oracle-server --env Walker2d-v5 --listen tcp/127.0.0.1:7447``, or the
 labelling front-end), then point the learner at it with ``--connect``. ``--reward true`` runs the
 same agent on the environment's own reward (the baseline; no feedback is asked).
-``learner-client export --run-dir D --out F`` writes the run's answered queries as a dataset.
+``learner-client export --run-dir D --out F`` writes the run's answered queries as a dataset;
+``learner-client evaluate --run-dir D`` plays the run's final policy on the true reward.
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--type-costs", type=_weights, default={}, help="costs for --type-choice uncertainty")
     p.add_argument("--segment-choice", choices=[c.value for c in SegmentChoice], default=d.segment_choice.value)
     p.add_argument("--combination", choices=[c.value for c in Combination], default=d.combination.value)
+    p.add_argument("--no-gating", action="store_true",
+                   help="do not weigh types by how well each explains the feedback it did not train on")  # fmt: skip
     p.add_argument("--reward-shift", type=float, default=d.reward_shift,
                    help="added to the standardised joint reward, then clipped at 0 (0: off)")  # fmt: skip
     p.add_argument("--segment-length", type=int, default=d.segment_length)
@@ -101,6 +104,7 @@ def config_from(args: argparse.Namespace) -> LearnerConfig:
         type_costs=args.type_costs,
         segment_choice=SegmentChoice(args.segment_choice),
         combination=Combination(args.combination),
+        gate_by_validation=not args.no_gating,
         reward_shift=args.reward_shift,
         segment_length=args.segment_length,
         n_envs=args.n_envs,
@@ -137,10 +141,33 @@ def export_main(argv: Sequence[str]) -> int:
     return 0
 
 
+def evaluate_main(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser(
+        prog="learner-client evaluate",
+        description="play a run's final policy on the true reward and write evaluation.json beside it",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--run-dir", type=Path, required=True)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mean/mode")
+    args = p.parse_args(argv)
+    from learner_client.evaluation import evaluate_run  # imports SB3: after argument errors
+
+    try:
+        result = evaluate_run(args.run_dir, args.episodes, deterministic=not args.stochastic)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"learner-client evaluate: {error}", file=sys.stderr)
+        return 2
+    print(result.describe())
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["export"]:
         return export_main(argv[1:])
+    if argv[:1] == ["evaluate"]:
+        return evaluate_main(argv[1:])
     args = parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from learner_client.run import run_learner  # imports torch and SB3: after argument errors

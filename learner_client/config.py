@@ -79,6 +79,8 @@ class LearnerConfig:
     type_costs: dict[FeedbackType, float] = field(default_factory=dict)
     segment_choice: SegmentChoice = SegmentChoice.DISAGREEMENT
     combination: Combination = Combination.INVERSE_VARIANCE
+    gate_by_validation: bool = True
+    """Weigh each type also by how well it explains the feedback it did not train on."""
     reward_shift: float = REWARD_SHIFT
     segment_length: int = 50
     n_envs: int = 4

@@ -76,6 +76,8 @@ class ModelMessage:
     """Each trained type's mean prediction on recent agent behaviour (standardisation start)."""
     stats_var: np.ndarray
     stats_count: float
+    gates: tuple[float, ...] | None = None
+    """Each trained type's weight from its validation quality (None: all alike)."""
 
 
 @dataclass
@@ -96,6 +98,8 @@ class FeedbackStats:
     latency_p50_ms: float | None = None
     latency_p99_ms: float | None = None
     correlation: dict[str, float] = field(default_factory=dict)
+    quality: dict[str, float] = field(default_factory=dict)
+    """Each trained type's agreement with the feedback it did not train on (``validation.py``)."""
     version: int = 0
     rounds: int = 0
     rejected: int = 0
@@ -112,6 +116,7 @@ def save_model_message(message: ModelMessage, path: Path) -> None:
                     "net_config": asdict(message.net_config),
                     "input_dim": message.input_dim,
                     "stats_count": message.stats_count,
+                    "gates": None if message.gates is None else list(message.gates),
                 }
             )
         ),
@@ -146,6 +151,7 @@ def load_model_message(path: Path) -> ModelMessage:
             stats_mean=np.array(data["stats_mean"]),
             stats_var=np.array(data["stats_var"]),
             stats_count=float(meta["stats_count"]),
+            gates=None if meta.get("gates") is None else tuple(float(g) for g in meta["gates"]),
         )
 
 
@@ -172,7 +178,7 @@ def snapshot_from(message: ModelMessage, spec: EncoderSpec) -> RewardSnapshot:
         models.append(model)
     encoder = spec.build()
     encoder.load_state(message.encoder)
-    return RewardSnapshot(message.version, TypedRewardNet(models).eval(), encoder, message.trained)
+    return RewardSnapshot(message.version, TypedRewardNet(models).eval(), encoder, message.trained, message.gates)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,7 +191,8 @@ class _Child:
     def __init__(self, config: LearnerConfig, spec: EncoderSpec, outbox: Any) -> None:
         self.config, self.outbox = config, outbox
         self.pool = SegmentPool()
-        self.joint_reward = JointReward(config.combination, config.reward_shift)  # the child's own view, for selection
+        # the child's own view, for selection
+        self.joint_reward = JointReward(config.combination, config.reward_shift, config.gate_by_validation)
         self.store = FeedbackStore(config.run_dir / "feedback.sqlite")
         self.session = zenoh.open(zenoh_config("peer", listen=config.listen, connect=config.connect))
         self.net_config = RewardNetConfig(hidden=config.reward_hidden, seed=config.seed)
@@ -250,6 +257,7 @@ class _Child:
                 stats_mean=stats.mean.copy(),
                 stats_var=stats.var.copy(),
                 stats_count=float(stats.count),
+                gates=snapshot.gates,
             )
         )
         self.outbox.put(self.stats())
@@ -272,6 +280,7 @@ class _Child:
             latency_p50_ms=float(np.percentile(latencies, 50)) if len(latencies) else None,
             latency_p99_ms=float(np.percentile(latencies, 99)) if len(latencies) else None,
             correlation=dict(self.evaluation.latest),
+            quality={t.value: q for t, q in self.trainer.quality.items() if q is not None},
             version=self.trainer.version,
             rounds=len(self.trainer.rounds),
             rejected=self.trainer.rejected,

@@ -52,12 +52,15 @@ class RewardSnapshot:
         net: the models, in eval mode.
         encoder: feature standardisation the models were trained with.
         trained: the types that have a trained model, in the order of ``net``'s stack.
+        gates: each trained type's weight in the joint reward, from its validation quality
+            (``validation.gates``); None weighs all types alike.
     """
 
     version: int
     net: TypedRewardNet
     encoder: FeatureEncoder
     trained: tuple[FeedbackType, ...]
+    gates: tuple[float, ...] | None = None
 
     def predict(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(B, *obs_shape)``, ``(B, ...)`` -> ``(len(trained), masks, B)`` rewards of the trained types."""
@@ -71,11 +74,16 @@ class JointReward:
 
     Args:
         combination: average the standardised types, or weight them by inverse uncertainty.
+        shift: added before clipping at 0 (``REWARD_SHIFT``).
+        gated: weigh each type also by its snapshot's validation gate (``validation.py``).
     """
 
-    def __init__(self, combination: Combination | str = Combination.MEAN, shift: float = REWARD_SHIFT) -> None:
+    def __init__(
+        self, combination: Combination | str = Combination.MEAN, shift: float = REWARD_SHIFT, gated: bool = True
+    ) -> None:
         self.combination = Combination(combination)
         self.shift = float(shift)
+        self.gated = gated
         self._snapshot: RewardSnapshot | None = None
         self._stats: RunningMeanStd | None = None
         self._lock = threading.Lock()
@@ -135,6 +143,14 @@ class JointReward:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per trained type, the standardised mean prediction and the standardised variance over its
         masks, each ``(len(trained), B)``; ``update`` folds the batch into the running stats."""
+        z, variance, _ = self.scored(observations, actions, update)
+        return z, variance
+
+    def scored(
+        self, observations: np.ndarray, actions: np.ndarray, update: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``standardised``'s two arrays and the gates ``(T,)`` to combine them with (None: ungated),
+        all of one snapshot (a publication may swap models between two calls)."""
         started = time.perf_counter()
         with self._lock:
             snapshot, stats = self._snapshot, self._stats
@@ -142,17 +158,18 @@ class JointReward:
             self.lock_wait_s += time.perf_counter() - started
         if snapshot is None or stats is None or not snapshot.trained:
             empty = np.zeros((0, len(observations)))
-            return empty, empty
+            return empty, empty, None
         rewards = snapshot.predict(observations, actions)  # (T, M, B)
         mean, variance = rewards.mean(axis=1), rewards.var(axis=1)
         if update:
             stats.update(mean.T)
         scale = np.sqrt(stats.var + 1e-8)[:, None]
-        return (mean - stats.mean[:, None]) / scale, variance / scale**2
+        gates = np.asarray(snapshot.gates, np.float64) if self.gated and snapshot.gates is not None else None
+        return (mean - stats.mean[:, None]) / scale, variance / scale**2, gates
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray, update: bool = True) -> np.ndarray:
-        z, variance = self.standardised(observations, actions, update)
-        return self.shifted(combine(z, variance, self.combination), has_model=len(z) > 0)
+        z, variance, gates = self.scored(observations, actions, update)
+        return self.shifted(combine(z, variance, self.combination, gates), has_model=len(z) > 0)
 
     def shifted(self, joint: np.ndarray, has_model: bool = True) -> np.ndarray:
         """``max(joint + shift, 0)`` (no shift, ``shift = 0``; zeros before any model)."""
@@ -161,11 +178,16 @@ class JointReward:
         return np.maximum(joint + self.shift, 0.0).astype(np.float32)
 
 
-def combine(z: np.ndarray, variance: np.ndarray, combination: Combination | str) -> np.ndarray:
-    """Joint reward ``(B,)`` from standardised predictions and variances ``(T, B)`` (zeros for T = 0)."""
+def combine(
+    z: np.ndarray, variance: np.ndarray, combination: Combination | str, gates: np.ndarray | None = None
+) -> np.ndarray:
+    """Joint reward ``(B,)`` from standardised predictions and variances ``(T, B)`` (zeros for T = 0),
+    each type also weighted by its gate ``(T,)`` when given (a gate of 0 leaves the type out)."""
     if len(z) == 0:
         return np.zeros(z.shape[1], dtype=np.float32)
+    type_weights = np.ones((len(z), 1)) if gates is None else np.asarray(gates, np.float64).reshape(-1, 1)
     if Combination(combination) is Combination.MEAN:  # "mean" == MEAN but is not MEAN: coerce, never fall through
-        return z.mean(axis=0).astype(np.float32)
-    weights = 1.0 / np.maximum(variance, VARIANCE_FLOOR)
+        weights = np.broadcast_to(type_weights, z.shape)
+    else:
+        weights = type_weights / np.maximum(variance, VARIANCE_FLOOR)
     return ((weights * z).sum(axis=0) / weights.sum(axis=0)).astype(np.float32)

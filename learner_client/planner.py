@@ -109,6 +109,13 @@ class QueryPlanner:
             except Exception:  # a failed choice must not end the asking for the rest of the run
                 log.exception("query planning failed")
 
+    def _gates(self) -> dict[FeedbackType, float] | None:
+        """Each trained type's validation gate in the published snapshot (None: ungated)."""
+        snapshot = self.joint_reward.snapshot
+        if not self.joint_reward.gated or snapshot is None or snapshot.gates is None:
+            return None
+        return dict(zip(snapshot.trained, snapshot.gates, strict=True))
+
     def plan(self, step: int) -> int:
         """Send queries until the schedule's target for ``step`` is met (or the pool, the
         in-flight limit or the answerers stop it); return how many were sent.
@@ -128,7 +135,7 @@ class QueryPlanner:
             for asked_type, asked in self.asked_per_type.items():
                 if asked and not np.isfinite(uncertainties.get(asked_type, np.inf)):
                     uncertainties[asked_type] = 0.0
-            feedback_type = self.chooser.choose(uncertainties, available)
+            feedback_type = self.chooser.choose(uncertainties, available, self._gates())
             if feedback_type is None:
                 break  # no live answerer serves any of our types (yet)
             n = min(self.items_per_query, shortfall)

@@ -7,10 +7,13 @@ are normalised for the policy only; the reward models see raw observations.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +59,8 @@ class RunSummary:
     asked_items: int = 0
     failed_queries: int = 0
     reward_correlation: dict[str, float] = field(default_factory=dict)
+    reward_quality: dict[str, float] = field(default_factory=dict)
+    """Each type's agreement with the feedback it did not train on, at the end (the gates' source)."""
     latency_p50_ms: float | None = None
     overhead_s: float = 0.0
     """Agent-thread time spent scoring steps with the learned reward."""
@@ -151,7 +156,7 @@ def run_learner(config: LearnerConfig) -> RunSummary:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
     learned = config.reward is RewardSource.LEARNED
-    joint_reward = JointReward(config.combination, config.reward_shift)
+    joint_reward = JointReward(config.combination, config.reward_shift, config.gate_by_validation)
     side: FeedbackSide | None = None
     sink = _Sink()
     base_env = make_vec_env(config, sink)
@@ -175,7 +180,8 @@ def run_learner(config: LearnerConfig) -> RunSummary:
     _keep_earlier_progress(run_dir / "logs")
     model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"]))
     saver = _Checkpoint(run_dir, config.checkpoint_every, env)
-    callbacks: list[BaseCallback] = [saver]
+    stopper = _StopOnSigterm()
+    callbacks: list[BaseCallback] = [saver, stopper]
     feedback: FeedbackCallback | None = None
     remaining = config.total_timesteps - model.num_timesteps
     try:
@@ -190,9 +196,12 @@ def run_learner(config: LearnerConfig) -> RunSummary:
             callbacks.append(feedback)
         started = time.perf_counter()  # after the feedback process's start-up: steps/s is the agent's
         if remaining > 0:
-            model.learn(
-                remaining, callback=CallbackList(callbacks), reset_num_timesteps=False, progress_bar=config.progress_bar
-            )
+            with stopper.installed():
+                model.learn(
+                    remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
+                    progress_bar=config.progress_bar,
+                )  # fmt: skip
+        remaining = int(model.num_timesteps) - (config.total_timesteps - remaining)  # steps taken (fewer if stopped)
         wall_s = time.perf_counter() - started
         saver.model = model
         saver.save()
@@ -214,6 +223,29 @@ def _keep_earlier_progress(log_dir: Path) -> None:
         while (log_dir / f"progress.{k}.csv").exists():
             k += 1
         current.rename(log_dir / f"progress.{k}.csv")
+
+
+class _StopOnSigterm(BaseCallback):
+    """SIGTERM ends training at the next step; the run is then checkpointed and summarised as
+    usual, so the same command resumes it (a benchmark driver stopping its cells relies on this)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.requested = threading.Event()
+
+    def _on_step(self) -> bool:
+        return not self.requested.is_set()
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+            yield
+            return
+        previous = signal.signal(signal.SIGTERM, lambda *_: self.requested.set())
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, previous)
 
 
 class _Sink:
@@ -255,6 +287,7 @@ def _summarise(
         summary.asked_items = stats.asked_items
         summary.failed_queries = stats.failed_queries
         summary.reward_correlation = dict(stats.correlation)
+        summary.reward_quality = dict(stats.quality)
         summary.latency_p50_ms = stats.latency_p50_ms
         summary.overhead_s = feedback.reward_env.reward_seconds if feedback.reward_env is not None else 0.0
         summary.wait_s = feedback.wait_s()

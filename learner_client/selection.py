@@ -34,6 +34,10 @@ from protocol import (
 
 PAIR_QUERY_TYPES = (FeedbackType.COMPARISON, FeedbackType.DESCRIPTIVE_PREFERENCE)
 
+GATE_FLOOR = 0.05
+"""Least weight of a type's uncertainty in the choice: a type whose model does not validate yet
+(too few items, say) is still asked once the others are well known."""
+
 
 class TypeChoice(StrEnum):
     RANDOM = "random"
@@ -160,9 +164,17 @@ class TypeChooser:
         self,
         uncertainties: Mapping[FeedbackType, float] | None = None,
         available: Collection[FeedbackType] | None = None,
+        gates: Mapping[FeedbackType, float] | None = None,
     ) -> FeedbackType | None:
         """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy), among
-        the ``available`` ones (those a live answerer serves; default all); None if none is."""
+        the ``available`` ones (those a live answerer serves; default all); None if none is.
+
+        Under ``uncertainty``, each type's uncertainty is multiplied by its gate (``gates``, its
+        validation quality, at least ``GATE_FLOOR``): the most uncertain of the types whose models
+        explain the feedback. Without it, a type whose masks disagree most while its model orders
+        the feedback no better than chance takes the budget (HalfCheetah: descriptive preferences got
+        258 of 346 items at 100k steps, demonstrations, the best validated type, 8).
+        """
         types = self.types if available is None else tuple(t for t in self.types if t in available)
         if not types:
             return None
@@ -184,7 +196,12 @@ class TypeChooser:
             chosen = untrained[self._turn % len(untrained)]
             self._turn += 1
             return chosen
-        return max(types, key=lambda t: uncertainties[t] / self.costs[t])
+
+        def score(t: FeedbackType) -> float:
+            gate = 1.0 if gates is None else max(float(gates.get(t, 1.0)), GATE_FLOOR)
+            return uncertainties[t] * gate / self.costs[t]
+
+        return max(types, key=score)
 
 
 def select_items(

@@ -24,6 +24,7 @@ from learner_client.joint_reward import JointReward, RewardSnapshot
 from learner_client.losses import preference_loss, regression_loss, set_values
 from learner_client.reward_model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from learner_client.threads import lower_priority
+from learner_client.validation import gates, validation_quality
 from protocol import FeedbackType, Query, Reply
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,8 @@ class RoundStats:
     epochs: dict[FeedbackType, int] = field(default_factory=dict)
     train_loss: dict[FeedbackType, float] = field(default_factory=dict)
     validation_loss: dict[FeedbackType, float] = field(default_factory=dict)
+    quality: dict[FeedbackType, float | None] = field(default_factory=dict)
+    """Each trained type's agreement with all the feedback it did not train on (``validation.py``)."""
 
 
 class RewardTrainer:
@@ -107,6 +110,8 @@ class RewardTrainer:
         """Replies that could not be turned into items (logged)."""
         self._rng = np.random.default_rng(config.seed)
         self._fitted_at = 0
+        self.quality: dict[FeedbackType, float | None] = {}
+        """The latest round's validation quality per trained type."""
         self._trained_sizes: dict[FeedbackType, int] = {}
         self.after_publish: list[Callable[[], None]] = []
         """Run in this thread after each publication (held-out evaluation, replay relabelling)."""
@@ -189,8 +194,11 @@ class RewardTrainer:
             stats.version, stats.seconds = self.version, time.monotonic() - started
             return stats
         self.version += 1
+        stats.quality = self._validate(trained, mean, std)
+        self.quality = stats.quality
         stacked = TypedRewardNet([self.models[t] for t in trained]).eval()
-        snapshot = RewardSnapshot(self.version, stacked, copy.deepcopy(self.encoder), tuple(trained))
+        type_gates = tuple(float(g) for g in gates(stats.quality, tuple(trained)))
+        snapshot = RewardSnapshot(self.version, stacked, copy.deepcopy(self.encoder), tuple(trained), type_gates)
         reference_obs, reference_actions = self.reference()
         self.joint_reward.publish(snapshot, reference_obs, reference_actions)
         for hook in self.after_publish:
@@ -198,6 +206,20 @@ class RewardTrainer:
         stats.seconds = time.monotonic() - started
         self.rounds.append(stats)
         return stats
+
+    def _validate(
+        self, trained: list[FeedbackType], mean: torch.Tensor, std: torch.Tensor
+    ) -> dict[FeedbackType, float | None]:
+        """Every trained model's agreement with the feedback it did not train on."""
+        datasets = {t: d.arrays() for t, d in self.datasets.items() if len(d)}
+        held_out = {t: self._holdout(len(a["y"])) for t, a in datasets.items()}
+        return validation_quality({t: self.models[t] for t in trained}, datasets, held_out, mean, std)
+
+    def _holdout(self, n: int) -> np.ndarray:
+        """Which of a type's ``n`` items its model does not train on: every ``validation_every``-th,
+        once there are two of them (early stopping watches them)."""
+        every = self.config.validation_every
+        return np.arange(n) % every == every - 1 if n >= 2 * every else np.zeros(n, dtype=bool)
 
     def _maybe_fit_encoder(self) -> None:
         """Fit the standardisation on the first round and whenever the data has doubled since
@@ -227,9 +249,7 @@ class RewardTrainer:
         """Epochs of minibatch training of one type, early-stopped on held-out items; the best
         weights (by validation loss) are kept. Returns (epochs, last train loss, best val loss)."""
         model, optimizer = self.models[feedback_type], self.optimizers[feedback_type]
-        n = len(data["y"])
-        every = self.config.validation_every
-        holdout = np.arange(n) % every == every - 1 if n >= 2 * every else np.zeros(n, dtype=bool)
+        holdout = self._holdout(len(data["y"]))
         train_idx, val_idx = np.flatnonzero(~holdout), np.flatnonzero(holdout)
         best_val, best_state, stale, epochs, train_loss = float("inf"), None, 0, 0, float("nan")
         model.train()

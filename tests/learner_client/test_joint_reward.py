@@ -235,3 +235,21 @@ def test_the_joint_reward_is_shifted_positive_and_clipped_at_zero() -> None:
     np.testing.assert_allclose(r, np.maximum(z + REWARD_SHIFT, 0.0), rtol=1e-6, atol=1e-6)
     assert abs(float(z.mean())) < 0.1 and (r > 0).mean() > 0.95
     assert (np.argsort(z[r > 0]) == np.argsort(r[r > 0])).all()
+
+
+def test_a_gate_of_zero_leaves_its_type_out_of_either_combination() -> None:
+    z = np.array([[1.0, 2.0], [-5.0, 7.0]])
+    variance = np.array([[0.5, 0.5], [0.01, 0.01]])
+    for combination in Combination:
+        np.testing.assert_allclose(combine(z, variance, combination, np.array([1.0, 0.0])), z[0], rtol=1e-6)
+
+
+def test_gates_weigh_the_mean_and_multiply_the_inverse_variances() -> None:
+    z = np.array([[1.0], [4.0]])
+    variance = np.array([[1.0], [0.5]])
+    gates = np.array([3.0, 1.0])
+    np.testing.assert_allclose(combine(z, variance, Combination.MEAN, gates), [(3 * 1 + 4) / 4], rtol=1e-6)
+    weights = gates / variance[:, 0]
+    expected = (weights * z[:, 0]).sum() / weights.sum()
+    np.testing.assert_allclose(combine(z, variance, Combination.INVERSE_VARIANCE, gates), [expected], rtol=1e-6)
+    np.testing.assert_allclose(combine(z, variance, Combination.MEAN, None), [2.5], rtol=1e-6)

@@ -56,3 +56,13 @@ def test_a_saved_model_message_reads_back_and_scores_the_same(tmp_path: Path) ->
     b = snapshot_from(loaded, spec).predict(observations, actions)
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, 0.0)
+
+
+def test_the_validation_gates_travel_with_the_models(tmp_path: Path) -> None:
+    path = tmp_path / "reward_models.npz"
+    save_model_message(replace(message(), gates=(0.25, 0.0)), path)
+    loaded = load_model_message(path)
+    assert loaded.gates == (0.25, 0.0)
+    assert snapshot_from(loaded, EncoderSpec((11,), 3, None)).gates == (0.25, 0.0)
+    save_model_message(message(), path)  # ungated (and files written before gates existed)
+    assert load_model_message(path).gates is None

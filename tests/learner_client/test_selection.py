@@ -210,6 +210,15 @@ def test_uncertainty_asks_untrained_types_first_then_the_most_uncertain_per_cost
     assert costly.choose({R: 1.0, C: 3.0, D: 2.0}) is D  # scores 1, 0.75, 1.33
 
 
+def test_uncertainty_is_weighed_by_each_types_validation_gate_with_a_floor() -> None:
+    chooser = TypeChooser((R, C, D), TypeChoice.UNCERTAINTY)
+    uncertain = {R: 1.0, C: 3.0, D: 2.0}
+    assert chooser.choose(uncertain, gates={R: 0.5, C: 0.1, D: 0.6}) is D  # scores 0.5, 0.3, 1.2
+    # a type that does not validate (gate 0) still counts at GATE_FLOOR: asked once the others are known
+    assert chooser.choose({R: 1.0, C: 100.0, D: 0.5}, gates={R: 0.0, C: 0.0, D: 0.02}) is C
+    assert chooser.choose({R: 1.0, C: 0.1, D: 0.5}, gates={R: 0.0, C: 0.0, D: 0.9}) is D
+
+
 # --- uncertainty of a type -----------------------------------------------------------------------
 
 

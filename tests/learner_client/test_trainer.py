@@ -19,6 +19,9 @@ from protocol import (
     Backend,
     ComparisonQuery,
     ComparisonReply,
+    Correction,
+    CorrectionQuery,
+    CorrectionReply,
     DemonstrationQuery,
     DemonstrationReply,
     DescriptionQuery,
@@ -312,3 +315,61 @@ def test_malformed_replies_are_counted_and_leave_the_datasets_unchanged() -> Non
     expected = PairSet(trainer.encoder.raw(good[1].observations, good[1].actions), np.ones(STEPS))
     assert np.array_equal(arrays["x2"][0], expected.features) and np.array_equal(arrays["y"], [0.0])
     assert trainer.train_round().epochs[FeedbackType.COMPARISON] >= 1
+
+
+# --- validation gates: a confidently wrong type gets no say ---------------------------------------
+
+
+def inverted_ratings(segments: list[Segment], prefix: str) -> list[tuple[Query, Reply]]:
+    """Ratings of the opposite reward: a type whose model will be confidently wrong."""
+    answered: list[tuple[Query, Reply]] = []
+    for query, reply in answered_ratings(segments, prefix):
+        assert isinstance(reply, RatingReply)
+        flipped = tuple(None if r is None else 11 - r for r in reply.ratings)
+        answered.append((query, RatingReply(reply.query_id, reply.answerer, flipped)))
+    return answered
+
+
+def answered_corrections(segments: list[Segment], prefix: str) -> list[tuple[Query, Reply]]:
+    """Each segment "corrected" by the better (by the true reward) of itself and its neighbour."""
+    answered: list[tuple[Query, Reply]] = []
+    for i in range(0, len(segments) - 8, 8):
+        chunk = tuple(segments[i : i + 8])
+        better = tuple(
+            Correction(n if true_reward(n.observations).sum() > true_reward(s.observations).sum() else None)
+            for s, n in zip(chunk, segments[i + 1 : i + 9], strict=True)
+        )
+        query_id = f"{prefix}-{i}"
+        answered.append((CorrectionQuery(query_id, ENV, chunk), CorrectionReply(query_id, "a1", better)))
+    return answered
+
+
+def test_a_type_trained_on_wrong_answers_is_gated_out_and_the_joint_reward_stays_right() -> None:
+    joint = JointReward(Combination.INVERSE_VARIANCE)
+    types = (FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.CORRECTION)
+    trainer = make_trainer(types, joint, round_seconds=3.0)
+    answered = (
+        inverted_ratings(synthetic_segments(160, seed=1), "r")
+        + answered_comparisons(synthetic_segments(320, seed=2), "c")
+        + answered_corrections(synthetic_segments(330, seed=3), "x")
+    )
+    for query, reply in answered:
+        trainer.add(query, reply)
+    stats = trainer.train_round()
+    # every model is tested on the others' items (and its own held-out ones): the ratings contradict
+    # both other types, which agree with each other
+    quality = {t: q for t, q in stats.quality.items() if q is not None}
+    assert set(quality) == set(types)
+    assert quality[FeedbackType.RATING] < 0 < min(quality[FeedbackType.COMPARISON], quality[FeedbackType.CORRECTION])
+    snapshot = joint.snapshot
+    assert snapshot is not None and snapshot.gates is not None
+    gates = dict(zip(snapshot.trained, snapshot.gates, strict=True))
+    assert gates[FeedbackType.RATING] == 0.0 and gates[FeedbackType.COMPARISON] > 0
+
+    observations, actions = reference_pairs(synthetic_segments(40, seed=7))
+    truth = true_reward(observations)
+    gated = joint(observations, actions, update=False)
+    joint.gated = False
+    ungated = joint(observations, actions, update=False)
+    assert np.corrcoef(gated, truth)[0, 1] > np.corrcoef(ungated, truth)[0, 1]
+    assert np.corrcoef(gated, truth)[0, 1] > 0.5

@@ -1,0 +1,373 @@
+"""A learning benchmark that survives interruptions: environments x reward configs x seeds.
+
+Every cell is one public ``learner-client`` run (against a fresh ``oracle-server`` of its own for
+the learned configs, so no cell's answers depend on what another asked), then ``learner-client
+evaluate`` of its final policy. A finished cell is appended, as one JSON line, to the results file
+(``bench/results/learning/cells.jsonl`` by default), which is what gets committed. Run the same
+command again after an interruption: cells already in the results file are skipped, a cell whose
+run directory holds a checkpoint resumes from it (the learner reloads its agent, its answered
+feedback and its reward models; the oracle its persisted state), and a cell that finished but was
+not yet recorded is only evaluated and recorded.
+
+Run:  python -m bench.learning.grid --envs HalfCheetah-v5 --configs true,mix --seeds 0,1,2 \\
+          --timesteps 500000 --budget 1500 --parallel 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from bench.learning.configs import CONFIGS, config_args, is_learned
+from bench.learning.curves import downsampled_progress
+
+DEFAULT_RESULTS = Path(__file__).resolve().parents[1] / "results" / "learning" / "cells.jsonl"
+ORACLE_READY_S = 300.0
+STOP_GRACE_S = 30.0
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (environment, reward config, seed) of the grid."""
+
+    env_id: str
+    config: str
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.env_id}/{self.config}/seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class GridSettings:
+    timesteps: int
+    budget: int
+    runs_dir: Path
+    results: Path
+    parallel: int
+    evaluation_episodes: int
+    checkpoint_every: int
+    extra_args: tuple[str, ...] = ()
+    """Further ``learner-client`` options of every cell."""
+    oracle_args: tuple[str, ...] = ()
+    """Further ``oracle-server`` options (e.g. ``--beta 0.1``)."""
+
+
+def finished_keys(results: Path) -> set[str]:
+    """Keys of the cells the results file already holds (a torn last line, from a kill while
+    appending, is ignored and its cell run again)."""
+    if not results.is_file():
+        return set()
+    keys = set()
+    for line in results.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError, KeyError):
+            keys.add(json.loads(line)["key"])
+    return keys
+
+
+_append_lock = threading.Lock()
+
+
+def append_result(results: Path, record: dict[str, object]) -> None:
+    """One line per cell, written and flushed under a lock (two cells may finish together)."""
+    results.parent.mkdir(parents=True, exist_ok=True)
+    line = json.dumps(record, sort_keys=True) + "\n"
+    with _append_lock, results.open("a") as out:
+        if out.tell() and not _ends_with_newline(results):
+            out.write("\n")  # a torn line from a killed run: never glue a record onto it
+        out.write(line)
+        out.flush()
+        os.fsync(out.fileno())
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
+# -- child processes -------------------------------------------------------------------------------
+
+_PR_SET_PDEATHSIG = 1
+_children: set[subprocess.Popen[bytes]] = set()
+_children_lock = threading.Lock()
+_stopping = threading.Event()
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _spawn(command: Sequence[str], log: Path) -> subprocess.Popen[bytes]:
+    """Start ``command`` in a process group of its own (so its own children can be stopped with it),
+    killed by the kernel if this driver dies first."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("ab") as out:
+        process = subprocess.Popen(
+            list(command), stdout=out, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent
+        )
+    with _children_lock:
+        _children.add(process)
+    return process
+
+
+def _stop(process: subprocess.Popen[bytes], grace_s: float = STOP_GRACE_S) -> None:
+    """SIGTERM the process's group, SIGKILL it after ``grace_s``."""
+    with _children_lock:
+        _children.discard(process)
+    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, sig)
+        try:
+            process.wait(timeout=wait_s)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    with contextlib.suppress(ProcessLookupError):  # children the group leader left behind
+        os.killpg(process.pid, signal.SIGKILL)
+
+
+def stop_all_children() -> None:
+    with _children_lock:
+        children = list(_children)
+    for child in children:
+        _stop(child, grace_s=10.0)
+
+
+@contextlib.contextmanager
+def oracle_for(cell: Cell, run_dir: Path, settings: GridSettings) -> Iterator[str | None]:
+    """A fresh oracle for a learned cell, its state persisted in the cell's run directory (a resumed
+    cell gets the same rating window and clusters back); None for the true-reward baseline."""
+    if not is_learned(cell.config):
+        yield None
+        return
+    from learner_client.demo import wait_for_oracle
+    from oracle_server.cli import server_command
+    from oracle_server.transport import free_port
+
+    port = free_port()
+    state_dir = run_dir / "oracle_state"
+    cached = settings.runs_dir / "calibration_cache" / cell.env_id / "calibration.npz"
+    own = state_dir / cell.env_id / "calibration.npz"
+    if cached.is_file() and not own.is_file():
+        own.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(cached, own)
+    command = server_command(
+        cell.env_id, port=port, answerer_id=f"grid-{cell.seed}", expert_dir=_shipped_expert_dir(), state_dir=state_dir,
+        extra=["--teacher-seed", str(cell.seed), *settings.oracle_args],
+    )  # fmt: skip
+    server = _spawn(command, run_dir / "oracle.log")
+    endpoint = f"tcp/127.0.0.1:{port}"
+    try:
+        wait_for_oracle(endpoint, cell.env_id, timeout_s=ORACLE_READY_S)
+        if own.is_file():  # copied back each time: an oracle whose experts changed rebuilt it
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(own, cached)
+        yield endpoint
+    finally:
+        _stop(server)
+
+
+def _shipped_expert_dir() -> Path:
+    from oracle_server.experts import SHIPPED_EXPERT_DIR
+
+    return SHIPPED_EXPERT_DIR
+
+
+def _learner(*args: str) -> list[str]:
+    return [sys.executable, "-m", "learner_client.cli", *args]
+
+
+def _run(command: Sequence[str], log: Path) -> int:
+    process = _spawn(command, log)
+    try:
+        return process.wait()
+    finally:
+        _stop(process)
+
+
+# -- one cell ----------------------------------------------------------------------------------------
+
+
+class CellFailed(RuntimeError):
+    """A cell's learner or evaluation exited with an error (its log says why)."""
+
+
+def run_cell(cell: Cell, settings: GridSettings) -> dict[str, object]:
+    """Train (or resume, or only evaluate) one cell and return its record."""
+    run_dir = settings.runs_dir / cell.env_id / cell.config / f"seed{cell.seed}"
+    summary_file = run_dir / "summary.json"
+    resumed = (run_dir / "agent.zip").is_file()
+    if not _finished(summary_file, settings.timesteps):
+        summary_file.unlink(missing_ok=True)
+        with oracle_for(cell, run_dir, settings) as endpoint:
+            command = _learner(
+                "--env", cell.env_id, "--seed", str(cell.seed), "--timesteps", str(settings.timesteps),
+                "--budget", str(settings.budget), "--run-dir", str(run_dir), "--no-progress",
+                "--checkpoint-every", str(settings.checkpoint_every),
+                *(["--connect", endpoint] if endpoint else []), *config_args(cell.config), *settings.extra_args,
+            )  # fmt: skip
+            started = time.monotonic()
+            code = _run(command, run_dir / "learner.log")
+            _add_wall(run_dir, time.monotonic() - started)
+            if _stopping.is_set():
+                raise CellFailed(f"{cell.key}: interrupted")
+            if code != 0 or not summary_file.is_file():
+                raise CellFailed(f"{cell.key}: learner-client exited {code}; see {run_dir / 'learner.log'}")
+            if not _finished(summary_file, settings.timesteps):
+                raise CellFailed(f"{cell.key}: stopped before {settings.timesteps:,} steps (resumes next time)")
+    episodes = str(settings.evaluation_episodes)
+    if _run(_learner("evaluate", "--run-dir", str(run_dir), "--episodes", episodes), run_dir / "evaluate.log"):
+        raise CellFailed(f"{cell.key}: evaluation failed; see {run_dir / 'evaluate.log'}")
+    return _record(cell, settings, run_dir, resumed)
+
+
+def _finished(summary_file: Path, timesteps: int) -> bool:
+    if not summary_file.is_file():
+        return False
+    with contextlib.suppress(json.JSONDecodeError, KeyError):
+        return int(json.loads(summary_file.read_text())["timesteps"]) >= timesteps
+    return False
+
+
+def _add_wall(run_dir: Path, seconds: float) -> None:
+    """Wall time over all attempts of a cell (a resumed cell's summary only knows its last one)."""
+    path = run_dir / "attempts.json"
+    attempts = json.loads(path.read_text()) if path.is_file() else []
+    attempts.append(seconds)
+    path.write_text(json.dumps(attempts))
+
+
+def _record(cell: Cell, settings: GridSettings, run_dir: Path, resumed: bool) -> dict[str, object]:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    evaluation = json.loads((run_dir / "evaluation.json").read_text())
+    attempts_file = run_dir / "attempts.json"
+    attempts = json.loads(attempts_file.read_text()) if attempts_file.is_file() else []
+    return {
+        "key": cell.key,
+        "env": cell.env_id,
+        "config": cell.config,
+        "seed": cell.seed,
+        "args": config_args(cell.config) + list(settings.extra_args),
+        "timesteps": summary["timesteps"],
+        "budget": settings.budget if is_learned(cell.config) else 0,
+        "eval_return_mean": evaluation["mean"],
+        "eval_return_std": evaluation["std"],
+        "eval_returns": evaluation["returns"],
+        "eval_deterministic": evaluation["deterministic"],
+        "train_final_return": summary["final_return"],
+        "steps_per_s": summary["steps_per_s"],
+        "wall_s": sum(attempts) if attempts else summary["wall_s"],
+        "attempts": len(attempts),
+        "resumed": resumed or len(attempts) > 1,
+        "parallel": settings.parallel,
+        "feedback": summary["feedback"],
+        "asked_items": summary["asked_items"],
+        "reward_correlation": summary["reward_correlation"],
+        "curve": downsampled_progress(run_dir / "logs"),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+# -- the grid ----------------------------------------------------------------------------------------
+
+
+def run_grid(cells: Sequence[Cell], settings: GridSettings) -> int:
+    """Run the cells not yet in the results file, ``settings.parallel`` at a time; return how many
+    failed (each is retried by the next invocation)."""
+    done = finished_keys(settings.results)
+    todo = [c for c in cells if c.key not in done]
+    print(f"{len(cells) - len(todo)} of {len(cells)} cells already recorded in {settings.results}; {len(todo)} to run")
+    failures = 0
+
+    def one(cell: Cell) -> None:
+        nonlocal failures
+        if _stopping.is_set():
+            return
+        started = time.monotonic()
+        print(f"[start] {cell.key}", flush=True)
+        try:
+            record = run_cell(cell, settings)
+        except CellFailed as error:
+            failures += 1
+            print(f"[failed] {error}", flush=True)
+            return
+        append_result(settings.results, record)
+        print(f"[done] {cell.key}: eval return {record['eval_return_mean']:.1f}, "
+              f"{record['steps_per_s']:.0f} steps/s, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
+
+    with ThreadPoolExecutor(max_workers=settings.parallel) as pool:
+        list(pool.map(one, todo))
+    return failures
+
+
+def _on_signal(signum: int, _frame: object) -> None:
+    _stopping.set()
+    stop_all_children()
+    raise SystemExit(128 + signum)
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m bench.learning.grid", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    p.add_argument("--envs", default="HalfCheetah-v5,Walker2d-v5", help="comma-separated environment ids")
+    p.add_argument("--configs", default="true,mix", help=f"comma-separated, each one of {sorted(CONFIGS)}, "
+                   "optionally with +modifiers (e.g. mix+shift0)")  # fmt: skip
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--timesteps", type=int, default=500_000)
+    p.add_argument("--budget", type=int, default=1500, help="feedback items per learned cell")
+    p.add_argument("--parallel", type=int, default=1, help="cells side by side (2 fit two cores)")
+    p.add_argument("--runs-dir", type=Path, default=Path("runs/learning"))
+    p.add_argument("--results", type=Path, default=DEFAULT_RESULTS, help="JSON lines, one per finished cell")
+    p.add_argument("--episodes", type=int, default=10, help="deterministic evaluation episodes of the final policy")
+    p.add_argument("--checkpoint-every", type=int, default=25_000, help="steps between checkpoints to resume from")
+    p.add_argument("--learner-args", default="", help="further learner-client options for every cell")
+    p.add_argument("--oracle-args", default="", help="further oracle-server options, e.g. '--beta 0.1'")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    try:
+        for config in configs:
+            config_args(config)
+    except KeyError as error:
+        print(f"grid: {error.args[0]}", file=sys.stderr)
+        return 2
+    cells = [
+        Cell(env, config, int(seed))
+        for env in args.envs.split(",")
+        for config in configs
+        for seed in args.seeds.split(",")
+    ]
+    settings = GridSettings(
+        timesteps=args.timesteps, budget=args.budget, runs_dir=args.runs_dir, results=args.results,
+        parallel=max(1, args.parallel), evaluation_episodes=args.episodes, checkpoint_every=args.checkpoint_every,
+        extra_args=tuple(args.learner_args.split()), oracle_args=tuple(args.oracle_args.split()),
+    )  # fmt: skip
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    try:
+        failures = run_grid(cells, settings)
+    finally:
+        stop_all_children()
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""The learning benchmark's driver: configs, the results file, and a real tiny grid that is
+interrupted and resumed (two 4k-step cells through the public learner-client, one against a real
+oracle-server), each cell recorded exactly once."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bench.learning.configs import config_args, is_learned
+from bench.learning.grid import append_result, finished_keys
+
+REPO = Path(__file__).resolve().parents[2]
+SMALL_ORACLE = "--clusters 50 --calibration-steps 500 --calibration-segments 20 --workers 1"
+
+
+def test_configs_compose_with_modifiers_and_name_what_is_unknown() -> None:
+    assert config_args("mix+shift0")[-2:] == ["--reward-shift", "0"]
+    assert config_args("comparison") == ["--types", "comparison"]
+    assert not is_learned("true+shift0") and is_learned("mix_mean")
+    with pytest.raises(KeyError, match="unknown config 'nope'"):
+        config_args("nope")
+    with pytest.raises(KeyError, match="unknown modifier 'fast'"):
+        config_args("mix+fast")
+
+
+def test_a_torn_last_line_is_ignored_and_never_glued_onto(tmp_path: Path) -> None:
+    results = tmp_path / "cells.jsonl"
+    results.write_text(json.dumps({"key": "a"}) + "\n" + '{"key": "b", "eval')  # killed mid-write
+    assert finished_keys(results) == {"a"}
+    append_result(results, {"key": "c"})
+    assert finished_keys(results) == {"a", "c"}
+    assert results.read_text().splitlines()[-1] == json.dumps({"key": "c"})
+
+
+def _grid(tmp_path: Path) -> list[str]:
+    return [
+        sys.executable, "-m", "bench.learning.grid", "--envs", "Swimmer-v5", "--configs", "true,comparison",
+        "--seeds", "0", "--timesteps", "4096", "--budget", "24", "--episodes", "1", "--checkpoint-every", "512",
+        "--runs-dir", str(tmp_path / "runs"), "--results", str(tmp_path / "cells.jsonl"),
+        "--oracle-args", SMALL_ORACLE,
+    ]  # fmt: skip
+
+
+def _processes_under(path: Path) -> list[int]:
+    """Live processes whose command line names ``path`` (the cells' run directories)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if str(path) in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode():
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+@pytest.mark.slow
+def test_an_interrupted_grid_resumes_its_cell_and_records_every_cell_once(tmp_path: Path) -> None:
+    results = tmp_path / "cells.jsonl"
+    learned_dir = tmp_path / "runs" / "Swimmer-v5" / "comparison" / "seed0"
+    log = (tmp_path / "first.log").open("wb")
+    driver = subprocess.Popen(_grid(tmp_path), cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                              env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    try:
+        deadline = time.monotonic() + 400
+        while not (learned_dir / "agent.zip").is_file():  # the learned cell runs, and has a checkpoint
+            assert driver.poll() is None, (tmp_path / "first.log").read_text()
+            assert time.monotonic() < deadline, "the learned cell never checkpointed"
+            time.sleep(0.2)
+        assert finished_keys(results) == {"Swimmer-v5/true/seed0"}
+        driver.send_signal(signal.SIGTERM)
+        assert driver.wait(timeout=90) != 0
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+        log.close()
+    time.sleep(1.0)
+    assert _processes_under(tmp_path) == [], "the driver's learner, oracle or workers outlived it"
+    assert finished_keys(results) == {"Swimmer-v5/true/seed0"}
+
+    second = subprocess.run(_grid(tmp_path), cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "1 of 2 cells already recorded" in second.stdout
+    records = [json.loads(line) for line in results.read_text().splitlines()]
+    assert [r["key"] for r in records] == ["Swimmer-v5/true/seed0", "Swimmer-v5/comparison/seed0"]
+    learned = records[1]
+    assert learned["resumed"] and learned["attempts"] == 2
+    assert learned["timesteps"] >= 4096 and learned["asked_items"] > 0
+    assert len(learned["eval_returns"]) == 1 and learned["eval_deterministic"]
+    assert "resuming" in (learned_dir / "learner.log").read_text()
+    assert _processes_under(tmp_path) == []

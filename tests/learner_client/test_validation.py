@@ -1,0 +1,39 @@
+"""Validation quality: agreement of a model's values with the feedback's orderings, and the gates."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from learner_client.validation import gates, pairwise_agreement, regression_agreement
+from protocol import FeedbackType
+
+R, C, D = FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.DEMONSTRATION
+
+
+def test_pairwise_agreement_counts_right_minus_wrong_and_ignores_ties() -> None:
+    first = np.array([2.0, 0.0, 5.0, 1.0, 3.0])
+    second = np.array([1.0, 1.0, 4.0, 0.0, 9.0])
+    p_first = np.array([1.0, 0.0, 1.0, 0.0, 0.5])  # right, right, right, wrong, tie
+    assert pairwise_agreement(first, second, p_first) == (3 - 1) / 4
+
+
+def test_pairwise_agreement_needs_enough_decided_items() -> None:
+    assert pairwise_agreement(np.ones(3), np.zeros(3), np.array([1.0, 0.5, 0.5])) is None
+
+
+def test_regression_agreement_is_kendalls_tau_over_pairs_with_different_targets() -> None:
+    targets = np.array([1.0, 2.0, 3.0, 3.0])
+    assert regression_agreement(targets * 10, targets) == 1.0
+    assert regression_agreement(-targets, targets) == -1.0
+    assert regression_agreement(np.array([1.0, 2.0, 4.0, 3.0]), targets) == 1.0  # the 3-3 pair does not count
+    assert regression_agreement(np.ones(4), np.ones(4)) is None
+
+
+def test_gates_clip_at_zero_and_fall_back_to_ones_when_nothing_validates() -> None:
+    np.testing.assert_allclose(gates({R: -0.3, C: 0.6}, (R, C)), [0.0, 0.6])
+    np.testing.assert_allclose(gates({R: -0.3, C: 0.0}, (R, C)), [1.0, 1.0])
+
+
+def test_an_untested_type_gets_the_mean_gate_of_the_tested_ones() -> None:
+    np.testing.assert_allclose(gates({R: 0.2, C: 0.6, D: None}, (R, C, D)), [0.2, 0.6, 0.4])
+    np.testing.assert_allclose(gates({R: None}, (R,)), [1.0])
