@@ -85,13 +85,23 @@ class RunSummary:
                 lines.append(
                     f"  learned vs true reward on held-out segments: r = {corr.get('step', 0):.2f} per step, "
                     f"{corr.get('segment', 0):.2f} per segment"
-                )
+                    + ("  <- does NOT rank the agent's behaviour like the true reward" if corr.get("segment", 0) <= 0
+                       else "")
+                )  # fmt: skip
+                if self._per_type():
+                    lines.append(f"  per type, held-out r per step (validation quality): {self._per_type()}")
             latency = f"{self.latency_p50_ms:.1f} ms" if self.latency_p50_ms is not None else "n/a"
             lines.append(
                 f"  answer latency p50 {latency}; agent waited {self.wait_s:.3f} s; "
                 f"reward scoring {self.overhead_s:.1f} s; {self.reward_versions} reward models published"
             )
         return "\n".join(lines)
+
+    def _per_type(self) -> str:
+        corr, quality = self.reward_correlation, self.reward_quality
+        return ", ".join(
+            f"{t} {corr[t]:.2f}" + (f" ({quality[t]:.2f})" if t in quality else "") for t in self.feedback if t in corr
+        )
 
 
 def make_vec_env(config: LearnerConfig, sink: Callable[[RecordedSegment], None]) -> VecEnv:

@@ -194,9 +194,9 @@ class RewardTrainer:
             stats.version, stats.seconds = self.version, time.monotonic() - started
             return stats
         self.version += 1
-        stats.quality = self._validate(trained, mean, std)
-        self.quality = stats.quality
         stacked = TypedRewardNet([self.models[t] for t in trained]).eval()
+        stats.quality = self._validate(stacked, tuple(trained))
+        self.quality = stats.quality
         type_gates = tuple(float(g) for g in gates(stats.quality, tuple(trained)))
         snapshot = RewardSnapshot(self.version, stacked, copy.deepcopy(self.encoder), tuple(trained), type_gates)
         reference_obs, reference_actions = self.reference()
@@ -207,13 +207,11 @@ class RewardTrainer:
         self.rounds.append(stats)
         return stats
 
-    def _validate(
-        self, trained: list[FeedbackType], mean: torch.Tensor, std: torch.Tensor
-    ) -> dict[FeedbackType, float | None]:
+    def _validate(self, stacked: TypedRewardNet, trained: tuple[FeedbackType, ...]) -> dict[FeedbackType, float | None]:
         """Every trained model's agreement with the feedback it did not train on."""
         datasets = {t: d.arrays() for t, d in self.datasets.items() if len(d)}
         held_out = {t: self._holdout(len(a["y"])) for t, a in datasets.items()}
-        return validation_quality({t: self.models[t] for t in trained}, datasets, held_out, mean, std)
+        return validation_quality(stacked, trained, datasets, held_out, self.encoder.mean, self.encoder.std)
 
     def _holdout(self, n: int) -> np.ndarray:
         """Which of a type's ``n`` items its model does not train on: every ``validation_every``-th,

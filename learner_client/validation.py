@@ -21,14 +21,15 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
-from learner_client.losses import set_values
-from learner_client.reward_model import MaskedMLP
+from learner_client.reward_model import TypedRewardNet
 from protocol import FeedbackType
 
 MIN_ITEMS = 3
 """Informative items (or pairs of items) a dataset needs to count."""
-MAX_ITEMS = 256
-"""Latest items of each dataset used (bounds the cost: about 0.1-0.3 s a round for six types)."""
+MAX_PAIRS = 2048
+"""(s, a) pairs of each dataset's latest items used, per side: about 40 segments, or hundreds of
+descriptions. Scoring is every type times every mask (24 passes): measured on two busy cores,
+128 items of each of six datasets took 10 s a round, as long as the training itself."""
 
 
 def pairwise_agreement(first: np.ndarray, second: np.ndarray, p_first: np.ndarray) -> float | None:
@@ -49,55 +50,62 @@ def regression_agreement(values: np.ndarray, targets: np.ndarray) -> float | Non
     return float(np.mean((dv * dt)[informative]))
 
 
-def _values(model: MaskedMLP, x: np.ndarray, w: np.ndarray, mean: torch.Tensor, std: torch.Tensor) -> np.ndarray:
-    """Each set's value under the model, averaged over its masks, ``(N,)``."""
-    features = (torch.from_numpy(x) - mean) / std  # (N, P, d)
-    masks = model.n_masks
+def _set_values(net: TypedRewardNet, x: np.ndarray, w: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """Every type's value of each set, averaged over its masks, ``(T, N)``. Only pairs of non-zero
+    weight are scored: a description's few clusters are padded to the segment length."""
+    n, p, _ = x.shape
+    weights = w.reshape(-1)
+    used = np.flatnonzero(weights)
+    features = (x.reshape(n * p, -1)[used] - mean) / std
     with torch.inference_mode():
-        rewards = model(features.reshape(1, -1, features.shape[-1]).expand(masks, -1, -1))
-        return set_values(rewards.reshape(masks, *w.shape), torch.from_numpy(w)).mean(dim=0).numpy()
+        rewards = net.predict(torch.from_numpy(features.astype(np.float32))).mean(dim=1).numpy()  # (T, pairs)
+    values = np.zeros((len(rewards), n))
+    for t, row in enumerate(rewards):
+        values[t] = np.bincount(used // p, weights=row * weights[used], minlength=n)
+    return values
 
 
-def agreement(
-    model: MaskedMLP, arrays: Mapping[str, np.ndarray], rows: np.ndarray, mean: torch.Tensor, std: torch.Tensor
-) -> float | None:
-    """The model's agreement with one dataset's items ``rows`` (None: too few informative ones)."""
-    if len(rows) == 0:
-        return None
-    first = _values(model, arrays["x1"][rows], arrays["w1"][rows], mean, std)
-    targets = arrays["y"][rows]
-    if "x2" in arrays:
-        second = _values(model, arrays["x2"][rows], arrays["w2"][rows], mean, std)
-        return pairwise_agreement(first, second, targets)
-    return regression_agreement(first, targets)
+def latest_rows(weights: np.ndarray) -> np.ndarray:
+    """Indices of the latest items whose (s, a) pairs add up to at most ``MAX_PAIRS`` (at least one)."""
+    pairs = (weights > 0).sum(axis=1)[::-1]
+    count = max(int(np.searchsorted(np.cumsum(pairs), MAX_PAIRS, side="right")), 1)
+    return np.arange(len(weights))[::-1][:count][::-1].copy()
 
 
 def validation_quality(
-    models: Mapping[FeedbackType, MaskedMLP],
+    net: TypedRewardNet,
+    trained: tuple[FeedbackType, ...],
     datasets: Mapping[FeedbackType, Mapping[str, np.ndarray]],
     held_out: Mapping[FeedbackType, np.ndarray],
-    mean: torch.Tensor,
-    std: torch.Tensor,
+    mean: np.ndarray,
+    std: np.ndarray,
 ) -> dict[FeedbackType, float | None]:
-    """Each model's mean agreement over the datasets it can be tested on (None: none).
+    """Each trained type's mean agreement over the datasets it can be tested on (None: none).
 
     Args:
-        models: the trained types' models.
+        net: the trained types' models, stacked in the order of ``trained``.
         datasets: every type's arrays (``TypeDataset.arrays``).
         held_out: per type, the boolean mask of its items its own model did not train on.
         mean, std: the feature standardisation the models were trained with.
     """
-    quality: dict[FeedbackType, float | None] = {}
-    for model_type, model in models.items():
-        scores = []
-        for data_type, arrays in datasets.items():
-            n = len(arrays["y"])
-            rows = np.arange(n) if data_type is not model_type else np.flatnonzero(held_out.get(data_type, []))
-            score = agreement(model, arrays, rows[-MAX_ITEMS:], mean, std)
+    scores: dict[FeedbackType, list[float]] = {t: [] for t in trained}
+    for data_type, arrays in datasets.items():
+        rows = latest_rows(arrays["w1"])
+        if len(rows) == 0:
+            continue
+        targets = arrays["y"][rows]
+        first = _set_values(net, arrays["x1"][rows], arrays["w1"][rows], mean, std)
+        second = _set_values(net, arrays["x2"][rows], arrays["w2"][rows], mean, std) if "x2" in arrays else None
+        own = np.asarray(held_out.get(data_type, np.zeros(len(arrays["y"]), bool)))[rows]
+        for t, model_type in enumerate(trained):
+            keep = own if model_type is data_type else np.ones(len(rows), dtype=bool)
+            if second is not None:
+                score = pairwise_agreement(first[t][keep], second[t][keep], targets[keep])
+            else:
+                score = regression_agreement(first[t][keep], targets[keep])
             if score is not None:
-                scores.append(score)
-        quality[model_type] = float(np.mean(scores)) if scores else None
-    return quality
+                scores[model_type].append(score)
+    return {t: (float(np.mean(s)) if s else None) for t, s in scores.items()}
 
 
 def gates(quality: Mapping[FeedbackType, float | None], trained: tuple[FeedbackType, ...]) -> np.ndarray:

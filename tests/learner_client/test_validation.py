@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from learner_client.validation import gates, pairwise_agreement, regression_agreement
+from learner_client.validation import MAX_PAIRS, gates, latest_rows, pairwise_agreement, regression_agreement
 from protocol import FeedbackType
 
 R, C, D = FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.DEMONSTRATION
@@ -37,3 +37,15 @@ def test_gates_clip_at_zero_and_fall_back_to_ones_when_nothing_validates() -> No
 def test_an_untested_type_gets_the_mean_gate_of_the_tested_ones() -> None:
     np.testing.assert_allclose(gates({R: 0.2, C: 0.6, D: None}, (R, C, D)), [0.2, 0.6, 0.4])
     np.testing.assert_allclose(gates({R: None}, (R,)), [1.0])
+
+
+def test_the_latest_items_are_taken_up_to_the_pair_budget() -> None:
+    weights = np.zeros((6, 50))
+    weights[:, :40] = 1.0  # 40 pairs an item
+    weights[5, :] = 1.0  # the latest has 50
+    rows = latest_rows(weights)
+    assert rows.tolist() == list(range(6 - len(rows), 6))  # the latest, in order
+    assert (weights[rows] > 0).sum() <= MAX_PAIRS or len(rows) == 1
+    assert latest_rows(np.zeros((0, 50))).tolist() == []
+    huge = np.ones((3, MAX_PAIRS + 1))
+    assert latest_rows(huge).tolist() == [2]  # one item even past the budget
