@@ -19,6 +19,9 @@ CONFIGS: dict[str, list[str]] = {
 """Defaults everywhere else: PPO with the environment's expert recipe, the uncertainty type choice,
 disagreement segment choice, inverse-variance combination."""
 
+PEER = "peer"
+"""imitation's PreferenceComparisons (``peer.py``): comparisons only, the learner's budget and PPO."""
+
 MODIFIERS: dict[str, list[str]] = {
     "shift0": ["--reward-shift", "0"],
 }
@@ -27,8 +30,12 @@ MODIFIERS: dict[str, list[str]] = {
 def config_args(name: str) -> list[str]:
     """The options of ``name`` (``KeyError`` naming the known configs and modifiers)."""
     base, *modifiers = name.split("+")
+    if base == PEER:
+        if modifiers:
+            raise KeyError(f"the peer takes no modifiers, got {name!r}")
+        return []
     if base not in CONFIGS:
-        raise KeyError(f"unknown config {base!r}; known: {', '.join(CONFIGS)}")
+        raise KeyError(f"unknown config {base!r}; known: {', '.join([*CONFIGS, PEER])}")
     unknown = [m for m in modifiers if m not in MODIFIERS]
     if unknown:
         raise KeyError(f"unknown modifier {unknown[0]!r} in {name!r}; known: {', '.join(MODIFIERS)}")
@@ -36,5 +43,10 @@ def config_args(name: str) -> list[str]:
 
 
 def is_learned(name: str) -> bool:
-    """Whether the config learns its reward (and so needs an oracle)."""
+    """Whether the config learns its reward from feedback."""
     return name.split("+")[0] != "true"
+
+
+def needs_oracle(name: str) -> bool:
+    """Whether the config asks this project's oracle (the peer makes its own labels)."""
+    return is_learned(name) and name != PEER

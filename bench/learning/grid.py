@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.learning.configs import CONFIGS, config_args, is_learned
+from bench.learning.configs import CONFIGS, PEER, config_args, is_learned, needs_oracle
 from bench.learning.curves import downsampled_progress
 
 DEFAULT_RESULTS = Path(__file__).resolve().parents[1] / "results" / "learning" / "cells.jsonl"
@@ -152,7 +152,7 @@ def stop_all_children() -> None:
 def oracle_for(cell: Cell, run_dir: Path, settings: GridSettings) -> Iterator[str | None]:
     """A fresh oracle for a learned cell, its state persisted in the cell's run directory (a resumed
     cell gets the same rating window and clusters back); None for the true-reward baseline."""
-    if not is_learned(cell.config):
+    if not needs_oracle(cell.config):
         yield None
         return
     from learner_client.demo import wait_for_oracle
@@ -192,6 +192,18 @@ def _learner(*args: str) -> list[str]:
     return [sys.executable, "-m", "learner_client.cli", *args]
 
 
+IMITATION = "imitation==1.0.1"
+
+
+def _peer(settings: GridSettings) -> list[str]:
+    """The peer's command: imitation installed beside this project's pins (``peer.py`` says why)."""
+    target = settings.runs_dir / "imitation"
+    if not (target / "imitation").is_dir():
+        subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), IMITATION],
+                       check=True)  # fmt: skip
+    return ["env", f"PYTHONPATH={target.resolve()}", sys.executable, "-m", "bench.learning.peer"]
+
+
 def _run(command: Sequence[str], log: Path) -> int:
     process = _spawn(command, log)
     try:
@@ -215,12 +227,13 @@ def run_cell(cell: Cell, settings: GridSettings) -> dict[str, object]:
     if not _finished(summary_file, settings.timesteps):
         summary_file.unlink(missing_ok=True)
         with oracle_for(cell, run_dir, settings) as endpoint:
-            command = _learner(
-                "--env", cell.env_id, "--seed", str(cell.seed), "--timesteps", str(settings.timesteps),
+            trainer = _peer(settings) if cell.config == PEER else _learner()
+            command = [
+                *trainer, "--env", cell.env_id, "--seed", str(cell.seed), "--timesteps", str(settings.timesteps),
                 "--budget", str(settings.budget), "--run-dir", str(run_dir), "--no-progress",
                 "--checkpoint-every", str(settings.checkpoint_every),
                 *(["--connect", endpoint] if endpoint else []), *config_args(cell.config), *settings.extra_args,
-            )  # fmt: skip
+            ]  # fmt: skip
             started = time.monotonic()
             code = _run(command, run_dir / "learner.log")
             _add_wall(run_dir, time.monotonic() - started)
@@ -325,8 +338,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m bench.learning.grid", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
     p.add_argument("--envs", default="HalfCheetah-v5,Walker2d-v5", help="comma-separated environment ids")
-    p.add_argument("--configs", default="true,mix", help=f"comma-separated, each one of {sorted(CONFIGS)}, "
-                   "optionally with +modifiers (e.g. mix+shift0)")  # fmt: skip
+    p.add_argument("--configs", default="true,mix", help=f"comma-separated, each one of {sorted(CONFIGS)} or "
+                   f"{PEER}, optionally with +modifiers (e.g. mix+shift0)")  # fmt: skip
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--timesteps", type=int, default=500_000)
     p.add_argument("--budget", type=int, default=1500, help="feedback items per learned cell")

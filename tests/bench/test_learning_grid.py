@@ -97,3 +97,18 @@ def test_an_interrupted_grid_resumes_its_cell_and_records_every_cell_once(tmp_pa
     assert len(learned["eval_returns"]) == 1 and learned["eval_deterministic"]
     assert "resuming" in (learned_dir / "learner.log").read_text()
     assert _processes_under(tmp_path) == []
+
+
+@pytest.mark.slow
+def test_the_peer_is_a_cell_like_the_others(tmp_path: Path) -> None:
+    """imitation's PreferenceComparisons through the same driver, recorded and evaluated the same way."""
+    command = [
+        sys.executable, "-m", "bench.learning.grid", "--envs", "Swimmer-v5", "--configs", "peer", "--seeds", "0",
+        "--timesteps", "2048", "--budget", "12", "--episodes", "1", "--runs-dir", str(tmp_path / "runs"),
+        "--results", str(tmp_path / "cells.jsonl"),
+    ]  # fmt: skip
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    (record,) = [json.loads(line) for line in (tmp_path / "cells.jsonl").read_text().splitlines()]
+    assert record["config"] == "peer" and record["feedback"] == {"comparison": 12}
+    assert record["timesteps"] >= 2048 and len(record["eval_returns"]) == 1

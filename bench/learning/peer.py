@@ -1,0 +1,107 @@
+"""The peer: imitation's ``PreferenceComparisons`` on the same environment, PPO and budget.
+
+imitation 1.0.1 pins gymnasium 0.29 (v4 MuJoCo environments only) and SB3 2.2.1. Its code runs
+unchanged on this project's gymnasium 1.4 and SB3 2.9, so it is installed beside them without its
+pins and the peer trains on the same v5 environments as every other cell:
+
+    pip install --no-deps --target runs/imitation imitation==1.0.1
+    PYTHONPATH=runs/imitation python -m bench.learning.peer --env HalfCheetah-v5 --run-dir runs/peer
+
+(The grid's ``peer`` config does this itself.) Settings, as the issue asks: the environment's PPO
+expert recipe (the learner's, with the same observation and reward normalisation), the same
+steps, the same number of comparisons as the learner's budget, fragments of 50 steps, imitation's
+synthetic gatherer on the true reward (noiseless), its defaults elsewhere (reward net
+``BasicRewardNet`` on (s, a) with input normalisation, 10 % of the comparisons at the start, a
+hyperbolic schedule, ``exploration_frac`` 0). It writes ``agent.zip``, ``normalization.npz``,
+``config.json`` and ``summary.json`` as ``learner-client`` does, so ``learner-client evaluate``
+and the report treat it like any cell. It cannot resume: imitation saves no state to continue
+from, so an interrupted peer cell starts over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir: Path) -> dict[str, object]:
+    import torch
+    from imitation.algorithms import preference_comparisons as pc
+    from imitation.rewards.reward_nets import BasicRewardNet
+    from imitation.util.networks import RunningNorm
+    from imitation.util.util import make_vec_env
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from oracle_server.expert_recipes import load_recipes
+
+    torch.set_num_threads(1)
+    recipe = load_recipes()[env_id]
+    if recipe.algorithm != "ppo":
+        raise ValueError(f"the peer trains PPO; {env_id}'s recipe is {recipe.algorithm}")
+    rng = np.random.default_rng(seed)
+    venv = make_vec_env(env_id, rng=rng, n_envs=recipe.n_envs)
+    reward_net = BasicRewardNet(venv.observation_space, venv.action_space, normalize_input_layer=RunningNorm)
+    agent = PPO("MlpPolicy", venv, seed=seed, device="cpu", gamma=recipe.gamma,
+                policy_kwargs=recipe.sb3_policy_kwargs(), **recipe.algorithm_kwargs)  # fmt: skip
+    trainer = pc.AgentTrainer(agent, reward_net, venv, rng=rng, exploration_frac=0.0)
+    # as the learner: the policy sees normalised observations and rewards, the reward net raw ones
+    normalised = VecNormalize(trainer.venv, norm_obs=True, norm_reward=True, gamma=recipe.gamma)
+    agent.set_env(normalised)
+    algorithm = pc.PreferenceComparisons(
+        trainer,
+        reward_net,
+        num_iterations=max(1, timesteps // 25_000),
+        fragmenter=pc.RandomFragmenter(rng=rng),
+        preference_gatherer=pc.SyntheticGatherer(rng=rng),
+        reward_trainer=pc.BasicRewardTrainer(pc.PreferenceModel(reward_net), pc.CrossEntropyRewardLoss(), rng=rng),
+        fragment_length=50,
+        initial_comparison_frac=0.1,
+    )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    algorithm.train(total_timesteps=timesteps, total_comparisons=comparisons)
+    wall_s = time.perf_counter() - started
+    agent.save(run_dir / "agent.zip")
+    obs_rms = normalised.obs_rms
+    np.savez(run_dir / "normalization.npz", mean=obs_rms.mean, var=obs_rms.var, count=obs_rms.count)
+    episodes = [info["r"] for info in list(agent.ep_info_buffer or [])[-20:]]
+    summary: dict[str, object] = {
+        "env_id": env_id, "algorithm": "ppo", "reward": "imitation PreferenceComparisons",
+        "timesteps": int(agent.num_timesteps), "wall_s": wall_s, "steps_per_s": agent.num_timesteps / wall_s,
+        "final_return": float(np.mean(episodes)) if episodes else None,
+        "feedback": {"comparison": len(algorithm.dataset)}, "asked_items": len(algorithm.dataset),
+        "reward_correlation": {},
+    }  # fmt: skip
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.learning.peer", description=__doc__.splitlines()[0])
+    p.add_argument("--env", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timesteps", type=int, default=500_000)
+    p.add_argument("--budget", type=int, default=1500, help="comparisons over the run")
+    p.add_argument("--run-dir", type=Path, required=True)
+    args, _ = p.parse_known_args(argv)  # the grid's learner-only options (checkpoints) do not apply
+    try:
+        import imitation  # noqa: F401
+    except ImportError:
+        print("peer: imitation is not importable; see this module's docstring for the install", file=sys.stderr)
+        return 2
+    (args.run_dir).mkdir(parents=True, exist_ok=True)
+    (args.run_dir / "config.json").write_text(json.dumps({"env_id": args.env, "algorithm": "ppo", "peer": True}))
+    summary = train_peer(args.env, args.seed, args.timesteps, args.budget, args.run_dir)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
