@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 
 BOOTSTRAP_REPS = 5000
+SHORT = {"rating": "rat", "comparison": "cmp", "demonstration": "demo", "correction": "corr", "description": "desc",
+         "descriptive_preference": "dpref"}  # fmt: skip
 
 
 def load_records(results: Path) -> list[dict[str, Any]]:
@@ -103,7 +105,8 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
     lines.append(
         "Final policy: deterministic true return over 10 episodes (`learner-client evaluate`); IQM over seeds "
         f"with a 95 % stratified-bootstrap interval (rliable, {BOOTSTRAP_REPS} reps). Steps/s: the agent's env "
-        "steps per second, relative to the true-reward cells of the same grid."
+        "steps per second, relative to the true-reward cells of the same grid. Items: training items per type "
+        "(a description gives one per cluster it covers)."
     )
     for env, configs in table.items():
         refs = reference_returns(env)
@@ -120,7 +123,7 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
             if true and config != "true":
                 speed += f" ({row['steps_per_s'] / true['steps_per_s']:.2f})"
             corr = f"{row['segment_corr']:.2f}" if row["segment_corr"] is not None else "-"
-            items = ", ".join(f"{k[:4]} {v:.0f}" for k, v in row["items"].items() if v) or "-"
+            items = ", ".join(f"{SHORT.get(k, k)} {v:.0f}" for k, v in row["items"].items() if v) or "-"
             low, high = row["ci"]
             lines.append(
                 f"| {config} | {len(row['seeds'])} | {row['timesteps']:,} | {row['iqm']:.0f} [{low:.0f}, {high:.0f}] "
@@ -158,7 +161,7 @@ def plot(records: list[dict[str, Any]], out: Path) -> None:
         ax.set_title(env)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("true episode return (training)")
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="center left")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
