@@ -104,6 +104,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return_ratio = learned_summary.final_return / true_summary.final_return
         speed_ratio = learned_summary.steps_per_s / true_summary.steps_per_s
         print(f"\nlearned-reward return / true-reward return: {return_ratio:.2f}; steps/s ratio: {speed_ratio:.2f}")
+        if return_ratio < 0.5:
+            print("the learned reward taught less than half of what the true reward did in this run: see the per-type "
+                  "correlations and validation qualities above, and bench/results/learning/diagnosis.md")  # fmt: skip
     print(f"plot: {plot}")
     return 0 if stopped else 1
 

@@ -112,3 +112,24 @@ def test_the_peer_is_a_cell_like_the_others(tmp_path: Path) -> None:
     (record,) = [json.loads(line) for line in (tmp_path / "cells.jsonl").read_text().splitlines()]
     assert record["config"] == "peer" and record["feedback"] == {"comparison": 12}
     assert record["timesteps"] >= 2048 and len(record["eval_returns"]) == 1
+
+
+def test_the_report_gives_iqm_intervals_ratios_and_a_figure(tmp_path: Path) -> None:
+    from bench.learning.report import main as report
+
+    def record(config: str, seed: int, value: float) -> dict[str, object]:
+        curve = {"timesteps": [1000.0, 2000.0], "rollout/ep_rew_mean": [0.0, value]}
+        return {"key": f"HalfCheetah-v5/{config}/seed{seed}", "env": "HalfCheetah-v5", "config": config, "seed": seed,
+                "eval_return_mean": value, "steps_per_s": 100.0 if config == "true" else 80.0, "timesteps": 2000,
+                "resumed": False, "reward_correlation": {"segment": 0.5}, "feedback": {"comparison": 10},
+                "curve": curve}  # fmt: skip
+
+    results = tmp_path / "cells.jsonl"
+    rows = [record("true", s, v) for s, v in enumerate((100.0, 200.0, 300.0))]
+    rows += [record("mix", s, v) for s, v in enumerate((50.0, 100.0, 150.0))]
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"torn')
+    assert report([str(results)]) == 0
+    table = results.with_suffix(".md").read_text()
+    assert "| mix | 3 | 2,000 | 100 [" in table and "| 0.50 | 80 (0.80) | 0.50 | cmp 10 |" in table
+    assert results.with_suffix(".png").stat().st_size > 10_000
+    assert report([str(tmp_path / "missing.jsonl")]) == 2
