@@ -68,7 +68,7 @@ def evaluate_run(run_dir: Path, episodes: int = 10, deterministic: bool = True) 
     config = json.loads(config_file.read_text())
     algorithm = ALGORITHMS[config["algorithm"]]
     model = algorithm.load(checkpoint, device="cpu")
-    normalise = _observation_normaliser(run_dir / "normalization.npz")
+    normalise = observation_normaliser(run_dir / "normalization.npz")
     sim = make_simulator(config["env_id"])  # the simulator the agent trained in, time limit included
     discrete = isinstance(sim.action_space, gym.spaces.Discrete)
 
@@ -94,7 +94,7 @@ def evaluate_run(run_dir: Path, episodes: int = 10, deterministic: bool = True) 
     return result
 
 
-def _observation_normaliser(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+def observation_normaliser(path: Path) -> Callable[[np.ndarray], np.ndarray]:
     """The policy's observation normalisation as training left it (identity when none was saved):
     VecNormalize's ``clip((obs - mean) / sqrt(var + eps), -10, 10)`` with its defaults."""
     if not path.is_file():

@@ -164,8 +164,13 @@ class JointReward:
         if update:
             stats.update(mean.T)
         scale = np.sqrt(stats.var + 1e-8)[:, None]
-        gates = np.asarray(snapshot.gates, np.float64) if self.gated and snapshot.gates is not None else None
-        return (mean - stats.mean[:, None]) / scale, variance / scale**2, gates
+        return (mean - stats.mean[:, None]) / scale, variance / scale**2, self.gates_of(snapshot)
+
+    def gates_of(self, snapshot: RewardSnapshot | None) -> np.ndarray | None:
+        """``snapshot``'s type gates ``(T,)`` as this joint reward applies them (None: ungated)."""
+        if not self.gated or snapshot is None or snapshot.gates is None:
+            return None
+        return np.asarray(snapshot.gates, np.float64)
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray, update: bool = True) -> np.ndarray:
         z, variance, gates = self.scored(observations, actions, update)

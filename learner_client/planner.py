@@ -112,9 +112,10 @@ class QueryPlanner:
     def _gates(self) -> dict[FeedbackType, float] | None:
         """Each trained type's validation gate in the published snapshot (None: ungated)."""
         snapshot = self.joint_reward.snapshot
-        if not self.joint_reward.gated or snapshot is None or snapshot.gates is None:
+        gates = self.joint_reward.gates_of(snapshot)
+        if snapshot is None or gates is None:
             return None
-        return dict(zip(snapshot.trained, snapshot.gates, strict=True))
+        return dict(zip(snapshot.trained, gates.tolist(), strict=True))
 
     def plan(self, step: int) -> int:
         """Send queries until the schedule's target for ``step`` is met (or the pool, the

@@ -45,13 +45,13 @@ def rollout(env_id: str, policy: Policy, steps: int, seed: int) -> tuple[np.ndar
 
 
 def behaviours(run_dir: Path, env_id: str, steps: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    from learner_client.evaluation import _observation_normaliser
+    from learner_client.evaluation import observation_normaliser
     from learner_client.run import ALGORITHMS
     from oracle_server.experts import SHIPPED_EXPERT_DIR, load_expert
 
     config = json.loads((run_dir / "config.json").read_text())
     agent = ALGORITHMS[config["algorithm"]].load(run_dir / "agent.zip", device="cpu")
-    normalise = _observation_normaliser(run_dir / "normalization.npz")
+    normalise = observation_normaliser(run_dir / "normalization.npz")
     expert = load_expert(sorted((SHIPPED_EXPERT_DIR / env_id).glob("*.policy.npz"))[0])
     rng = np.random.default_rng(0)
     return {
