@@ -27,7 +27,7 @@ MODES = ("true", "scoring", "thread", "process")
 def burn(stop: threading.Event) -> None:
     import torch
 
-    from learner_client.reward_model import MaskedMLP
+    from learner_client.reward.model import MaskedMLP
 
     torch.set_num_threads(1)
     model = MaskedMLP(14)
@@ -46,11 +46,11 @@ def run_mode(mode: str) -> float:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+    from learner_client.agent.envs import LearnedRewardVecEnv
+    from learner_client.agent.run import _algorithm_kwargs, make_vec_env
     from learner_client.config import LearnerConfig
-    from learner_client.envs import LearnedRewardVecEnv
-    from learner_client.joint_reward import JointReward, RewardSnapshot
-    from learner_client.reward_model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
-    from learner_client.run import _algorithm_kwargs, make_vec_env
+    from learner_client.reward.joint import JointReward, RewardSnapshot
+    from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
     from protocol import FeedbackType
 
     torch.set_num_threads(1)

@@ -14,8 +14,8 @@ import time
 
 import labelling_server  # noqa: F401  (MUJOCO_GL=egl before mujoco is imported)
 from labelling_server.render import render_clip, sprite_sheet
-from oracle_server.ask import random_segments
-from oracle_server.simulator import make_simulator
+from simulation.segments import random_segments
+from simulation.simulators import make_simulator
 
 
 def main() -> None:

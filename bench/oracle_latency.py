@@ -34,15 +34,17 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from oracle_server.ask import one_query_per_type, random_segments
-from oracle_server.cli import server_command
-from oracle_server.client import FeedbackClient
+from experts.loading import SHIPPED_EXPERT_DIR, ExpertFiles
+from experts.training import train_expert
+from ground_truth.config import WorldConfig
+from network.asker import FeedbackClient
+from network.processes import oracle_command
+from network.zenoh_config import MSGPACK, free_port, zenoh_config
+from oracle_server.ask import one_query_per_type
 from oracle_server.config import OracleConfig
-from oracle_server.experts import SHIPPED_EXPERT_DIR, ExpertFiles
 from oracle_server.oracle import Oracle
-from oracle_server.training import train_expert
-from oracle_server.transport import MSGPACK, free_port, zenoh_config
 from protocol import ErrorReply, FeedbackType, Query, RatingQuery, decode, encode
+from simulation.segments import random_segments
 
 ECHO_KEY = "bench/echo"
 
@@ -93,9 +95,8 @@ def run_in_process(env_id: str, expert_dir: Path, state_dir: Path, workers: int)
     share an interpreter with the asking client (which a learner would not either).
     Framing: a 4-byte little-endian length, then the encoded query; the reply is one text line.
     """
-    oracle = Oracle.create(
-        OracleConfig(env_id=env_id, expert_dir=expert_dir, state_dir=state_dir, n_workers=workers), "oracle-local"
-    )
+    world = WorldConfig(env_id=env_id, expert_dir=expert_dir, state_dir=state_dir, n_workers=workers)
+    oracle = Oracle.create(OracleConfig(world), "oracle-local")
     try:
         print("ready", flush=True)
         while header := sys.stdin.buffer.read(4):
@@ -312,7 +313,7 @@ def main() -> int:
             train_expert(args.env, expert_dir, timesteps=4096, seed=seed, n_checkpoints=2)
     oracle_port, echo_port = free_port(), free_port()
     server = start(
-        server_command(
+        oracle_command(
             args.env,
             port=oracle_port,
             answerer_id=args.answerer,

@@ -28,11 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from learner_client.demo import wait_for_oracle
+from bench.calibration_cache import keep_calibration, seed_calibration
 from learner_client.plots import plot_runs, read_progress
-from oracle_server.cli import server_command
-from oracle_server.demo import stop_server
-from oracle_server.transport import free_port
+from network.processes import oracle_command, spawn, stop_and_report, wait_until_answering
+from network.zenoh_config import free_port
 from protocol import FeedbackType
 
 CONFIGS: dict[str, list[str]] = {  # true and mix first, one after the other: their speed is compared
@@ -46,25 +45,19 @@ def start_oracle(args: argparse.Namespace, run_dir: Path) -> tuple[subprocess.Po
     """A fresh oracle for one run, with the calibration copied from the bench's cache."""
     port = free_port()
     state_dir = run_dir / "oracle_state"
-    cached = args.runs_dir / "calibration_cache" / args.env / "calibration.npz"
-    if cached.is_file():
-        (state_dir / args.env).mkdir(parents=True, exist_ok=True)
-        shutil.copy(cached, state_dir / args.env / "calibration.npz")
-    command = server_command(
+    cache = args.runs_dir / "calibration_cache"
+    seed_calibration(cache, state_dir, args.env)
+    command = oracle_command(
         args.env, port=port, answerer_id="bench-oracle", expert_dir=args.expert_dir, state_dir=state_dir
     )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with (run_dir / "oracle.log").open("wb") as out:
-        server = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+    server = spawn(command, log_path=run_dir / "oracle.log")
     endpoint = f"tcp/127.0.0.1:{port}"
     try:
-        wait_for_oracle(endpoint, args.env)
+        wait_until_answering(endpoint, args.env, process=server)
     except BaseException:
-        server.kill()
+        stop_and_report(server, "the oracle")
         raise
-    # Copied back every time: an oracle whose experts changed rebuilt a stale cache (its fingerprint).
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copy(state_dir / args.env / "calibration.npz", cached)
+    keep_calibration(cache, state_dir, args.env)
     return server, endpoint
 
 
@@ -83,7 +76,7 @@ def run_config(name: str, seed: int, args: argparse.Namespace) -> dict[str, obje
         result = subprocess.run(command, capture_output=True, text=True, timeout=args.run_timeout)
     finally:
         if server is not None:
-            stop_server(server)
+            stop_and_report(server, "the oracle")
     if result.returncode != 0:
         print(result.stdout[-3000:], result.stderr[-3000:], file=sys.stderr)
         raise RuntimeError(f"{name} seed {seed} exited with {result.returncode}")

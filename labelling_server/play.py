@@ -12,8 +12,8 @@ import threading
 import numpy as np
 
 from labelling_server.render import jpeg
-from oracle_server.simulator import Simulator, make_simulator
 from protocol import Segment, SimState
+from simulation.simulators import Simulator, make_simulator
 
 HIGHWAY_KEYS = {"LANE_LEFT": "ArrowLeft", "LANE_RIGHT": "ArrowRight", "FASTER": "ArrowUp", "SLOWER": "ArrowDown"}
 """Keyboard key of each highway-env meta-action (IDLE is the space bar)."""
@@ -55,10 +55,6 @@ class PlaySession:
         self._actions: list[int] = []
         self._obs = self._sim.restore(start)
         self.ended = False
-
-    def frame(self) -> bytes:
-        with self._lock:
-            return jpeg(self._sim.render())
 
     def restart(self) -> bytes:
         with self._lock:

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
-from oracle_server.simulator import Simulator, make_simulator
 from protocol import SimState
+from simulation.simulators import Simulator, make_simulator
 
 SPRITE_MAX_WIDTH = 2400
 """Widest sprite sheet in pixels (JPEG allows 65 535; browsers decode this size quickly)."""
@@ -162,5 +162,14 @@ class RenderPool:
             self._cache.popitem(last=False)
         return future
 
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop rendering: clips waiting are cancelled, and a clip being rendered is not waited for
+        (a 50-step MuJoCo clip took 10 s on busy cores, longer than a server may take to stop)."""
+        processes = list(getattr(self._pool, "_processes", {}).values())  # the executor has no terminate()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.join(timeout=0.5)
+            if process.is_alive():
+                process.terminate()
+        for process in processes:
+            process.join(timeout=timeout_s)

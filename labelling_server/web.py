@@ -29,9 +29,9 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
 from labelling_server.board import BoardError, Task, TaskBoard, check_person
-from labelling_server.goals import task_goal
 from labelling_server.human import HumanAnswerer
 from protocol import FeedbackType
+from simulation.registry import spec_of
 
 STATIC = Path(__file__).parent / "static"
 RENDER_WAIT_S = 120.0
@@ -110,7 +110,7 @@ def create_app(answerer: HumanAnswerer, board: TaskBoard, token: str | None = No
             **board.snapshot(me),
             "me": me,
             "env_id": answerer.env_id,
-            "goal": task_goal(answerer.env_id),
+            "goal": spec_of(answerer.env_id).goal,
             "types": [t.value for t in answerer.feedback_types],
         }
 

@@ -1,4 +1,6 @@
-"""Everything a learner run is configured by (the ``learner-client`` options, one to one)."""
+"""Everything a learner run is configured by: the ``learner-client`` options are generated from
+``LearnerConfig`` (each field's default, type and docstring), and ``--config FILE`` reads the same
+names from TOML. A leaf module: the enums the implementation switches on are defined here."""
 
 from __future__ import annotations
 
@@ -7,12 +9,80 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from learner_client.joint_reward import REWARD_SHIFT, Combination
-from learner_client.selection import SegmentChoice, TypeChoice
+from common.settings import option
 from protocol import FeedbackType
+
+REWARD_SHIFT = 2.0
+"""Added to the joint reward (in standardised units), which is then clipped at 0, so that it is
+almost always positive. Standardised rewards have mean 0, and the models' offset is arbitrary
+(Bradley-Terry is shift-invariant). In environments that end an episode on failure (Hopper,
+Walker2d, Ant, Humanoid, highway-env crashes), a mostly negative reward teaches the agent to end
+its episodes: measured here, Hopper PPO on the unshifted mix reached a true return of 56 where the
+true reward gave 382 at 200k steps. A positive shift means being alive is worth something, as it
+is under all ten environments' own rewards; in the others (no termination) it changes nothing."""
+
+
+class Combination(StrEnum):
+    """How the joint reward combines the standardised per-type predictions."""
+
+    MEAN = "mean"
+    """Their plain mean."""
+    INVERSE_VARIANCE = "inverse_variance"
+    """Weighted by each type's inverse (standardised) variance over its masks."""
+
+
+class TypeChoice(StrEnum):
+    """Which feedback type the next query asks for."""
+
+    RANDOM = "random"
+    ROUND_ROBIN = "round_robin"
+    MIX = "mix"
+    """Drawn with the ``type_mix`` weights."""
+    UNCERTAINTY = "uncertainty"
+    """The type whose model is least certain about the pool, per unit of ``type_costs``."""
+
+
+class SegmentChoice(StrEnum):
+    """Which recorded segments a query asks about."""
+
+    RANDOM = "random"
+    DISAGREEMENT = "disagreement"
+    """Those the type's masks disagree most about."""
+
+
+def parse_types(text: str) -> tuple[FeedbackType, ...]:
+    """``rating,comparison`` (or ``all``) as feedback types, each once."""
+    if text.strip() == "all":
+        return tuple(FeedbackType)
+    try:
+        return tuple(dict.fromkeys(FeedbackType(t.strip()) for t in text.split(",") if t.strip()))
+    except ValueError as error:
+        raise ValueError(f"{error}; types are {', '.join(t.value for t in FeedbackType)} or all") from None
+
+
+def parse_weights(text: str) -> dict[FeedbackType, float]:
+    """``rating=2,comparison=1`` as a weight per feedback type."""
+    weights: dict[FeedbackType, float] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, _, value = part.partition("=")
+        try:
+            weights[FeedbackType(name.strip())] = float(value)
+        except ValueError:
+            raise ValueError(f"expected type=weight pairs like rating=2,comparison=1, got {part!r}") from None
+    return weights
+
+
+def _show_types(types: tuple[FeedbackType, ...]) -> list[str]:
+    return [t.value for t in types]
+
+
+def _show_weights(weights: dict[FeedbackType, float]) -> dict[str, float]:
+    return {t.value: w for t, w in weights.items()}
 
 
 class RewardSource(StrEnum):
+    """What the agent is trained on."""
+
     LEARNED = "learned"
     """The joint learned reward (the point of the project)."""
     TRUE = "true"
@@ -20,6 +90,8 @@ class RewardSource(StrEnum):
 
 
 class ScheduleKind(StrEnum):
+    """How the feedback budget is spread over the run."""
+
     UNIFORM = "uniform"
     """The budget after the initial batch is spread evenly over the run."""
     DECREASING = "decreasing"
@@ -63,38 +135,74 @@ class FeedbackSchedule:
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    env_id: str = "Walker2d-v5"
+    """One learner run: the agent, the feedback it asks for, and how its reward is learned."""
+
+    env_id: str = field(default="Walker2d-v5", metadata=option(flag="--env"))
+    """Environment id, e.g. HalfCheetah-v5."""
     algorithm: str = "ppo"
-    total_timesteps: int = 100_000
+    """ppo or sac, with the environment's expert recipe as its settings."""
+    total_timesteps: int = field(default=100_000, metadata=option(flag="--timesteps"))
+    """Environment steps of the run."""
     seed: int = 0
+    """Seed of the agent, the environments and the query choices."""
     run_dir: Path = Path("runs/learner")
+    """Logs, checkpoints, the feedback database, the effective config.toml."""
     reward: RewardSource = RewardSource.LEARNED
-    feedback_types: tuple[FeedbackType, ...] = tuple(FeedbackType)
+    """learned: from feedback; true: the environment's own reward (the baseline, nothing asked)."""
+    feedback_types: tuple[FeedbackType, ...] = field(
+        default=tuple(FeedbackType), metadata=option(flag="--types", parse=parse_types, show=_show_types)
+    )
+    """Comma-separated feedback types to ask for, or all."""
     budget: int = 1000
+    """Feedback items over the run."""
     initial_fraction: float = 0.1
+    """Share of the budget asked at the start, before the first policy update."""
     schedule: ScheduleKind = ScheduleKind.UNIFORM
+    """How the rest of the budget is spread over the run."""
     items_per_query: int = 8
+    """Items (segments, pairs or start states) per query."""
     type_choice: TypeChoice = TypeChoice.UNCERTAINTY
-    type_mix: dict[FeedbackType, float] = field(default_factory=dict)
-    type_costs: dict[FeedbackType, float] = field(default_factory=dict)
+    """Which type each query asks for."""
+    type_mix: dict[FeedbackType, float] = field(
+        default_factory=dict, metadata=option(parse=parse_weights, show=_show_weights)
+    )
+    """Weights for type_choice mix, e.g. rating=2,comparison=1 (none: uniform)."""
+    type_costs: dict[FeedbackType, float] = field(
+        default_factory=dict, metadata=option(parse=parse_weights, show=_show_weights)
+    )
+    """Cost of one item per type for type_choice uncertainty, e.g. demonstration=3 (none: 1 each)."""
     segment_choice: SegmentChoice = SegmentChoice.DISAGREEMENT
+    """Which recorded segments a query asks about."""
     combination: Combination = Combination.INVERSE_VARIANCE
-    gate_by_validation: bool = True
+    """How the joint reward combines the per-type models."""
+    gate_by_validation: bool = field(default=True, metadata=option(negate="--no-gating"))
     """Weigh each type also by how well it explains the feedback it did not train on."""
     reward_shift: float = REWARD_SHIFT
+    """Added to the standardised joint reward, then clipped at 0 (0: off); keeps being alive worth something."""
     segment_length: int = 50
+    """Steps of the recorded segments queries ask about."""
     n_envs: int = 4
+    """Environments stepped side by side."""
     max_in_flight: int = 8
     """Queries sent but not yet answered, at most (a person should not face a flood)."""
-    query_timeout_s: float = 60.0
+    query_timeout_s: float = field(default=60.0, metadata=option(flag="--query-timeout"))
+    """Seconds to wait for one answer before retrying (raise it for people)."""
     share_feedback: bool = False
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
+    """Also learn from other learners' answered queries on feedback/*."""
+    connect: tuple[str, ...] = field(default=(), metadata=option(repeat=True))
+    """Zenoh endpoint of the answerers, e.g. tcp/127.0.0.1:7447 (repeatable)."""
+    listen: tuple[str, ...] = field(default=(), metadata=option(repeat=True))
+    """Zenoh endpoint to listen on (repeatable)."""
     namespace: str = "rlhf"
+    """Key prefix of the deployment (the answerers' --namespace)."""
     reward_hidden: tuple[int, ...] = (128, 128, 128)
-    reward_round_s: float = 10.0
+    """Hidden layer widths of each type's reward MLP, comma-separated."""
+    reward_round_s: float = field(default=10.0, metadata=option(flag="--reward-round-seconds"))
+    """Seconds between reward-model training rounds (at most)."""
     checkpoint_every: int = 50_000
-    progress_bar: bool = True
+    """Steps between checkpoints a crashed or stopped run resumes from."""
+    progress_bar: bool = field(default=True, metadata=option(negate="--no-progress"))
+    """Show a progress bar."""
 
     def schedule_for(self) -> FeedbackSchedule:
         return FeedbackSchedule(self.budget, self.total_timesteps, self.initial_fraction, self.schedule)

@@ -12,63 +12,34 @@
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+from experts.training import add_demo_expert_arguments, demo_experts
+from learner_client.agent.run import run_learner
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.plots import plot_runs
-from learner_client.run import run_learner
-from oracle_server.cli import server_command
-from oracle_server.client import FeedbackClient
-from oracle_server.demo import stop_server
-from oracle_server.experts import ExpertFiles, demo_expert_dir
-from oracle_server.training import train_expert
-from oracle_server.transport import free_port, zenoh_config
-
-
-def wait_for_oracle(endpoint: str, env_id: str, timeout_s: float = 300.0) -> None:
-    import zenoh
-
-    deadline = time.monotonic() + timeout_s
-    with zenoh.open(zenoh_config("peer", connect=[endpoint])) as session:
-        client = FeedbackClient(session, env_id)
-        while time.monotonic() < deadline:
-            if client.answerers(timeout=2.0):
-                return
-            time.sleep(1.0)
-    raise TimeoutError(f"no oracle answered on {endpoint} within {timeout_s} s")
+from network.processes import oracle_command, spawn, stop_and_report, wait_until_answering
+from network.zenoh_config import free_port
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="learner-demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="Walker2d-v5")
-    parser.add_argument(
-        "--expert-dir",
-        type=Path,
-        default=None,
-        help="default: the shipped experts, else demo_experts/ (trained if empty)",
-    )
-    parser.add_argument("--train-steps", type=int, default=200_000, help="PPO steps of a demo expert, if needed")
-    parser.add_argument("--timesteps", type=int, default=60_000)
-    parser.add_argument("--budget", type=int, default=300, help="feedback items")
-    parser.add_argument("--run-dir", type=Path, default=Path("runs/demo"))
-    parser.add_argument("--seed", type=int, default=0)
+    parser = argparse.ArgumentParser(prog="learner-demo", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
+    parser.add_argument("--env", default="Walker2d-v5", help="environment id")
+    add_demo_expert_arguments(parser)
+    parser.add_argument("--timesteps", type=int, default=60_000, help="environment steps of each of the two runs")
+    parser.add_argument("--budget", type=int, default=300, help="feedback items the learned run asks for")
+    parser.add_argument("--run-dir", type=Path, default=Path("runs/demo"), help="both runs, oracle state, plot")
+    parser.add_argument("--seed", type=int, default=0, help="seed of both runs")
     args = parser.parse_args(argv)
-    args.expert_dir = demo_expert_dir(args.env, args.expert_dir)
-
-    if not ExpertFiles.find(args.expert_dir, args.env).experts:
-        print(
-            f"No expert for {args.env} in {args.expert_dir}: training a small PPO expert ({args.train_steps:,} steps)."
-        )
-        train_expert(args.env, args.expert_dir, timesteps=args.train_steps, seed=0, n_checkpoints=4, progress_bar=True)
+    args.expert_dir = demo_experts(args.env, args.expert_dir, train_steps=args.train_steps)
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    command = server_command(
+    command = oracle_command(
         args.env,
         port=port,
         answerer_id="demo-oracle",
@@ -76,9 +47,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         state_dir=args.run_dir / "oracle_state",
     )
     print("starting the oracle:", " ".join(command[2:]))
-    server = subprocess.Popen(command)
+    server = spawn(command)
     try:
-        wait_for_oracle(endpoint, args.env)
+        wait_until_answering(endpoint, args.env, process=server)
         learned = LearnerConfig(
             env_id=args.env,
             total_timesteps=args.timesteps,
@@ -92,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("\nbaseline: the same PPO on the true reward")
         true_summary = run_learner(replace(learned, reward=RewardSource.TRUE, run_dir=args.run_dir / "true"))
     finally:
-        stopped = stop_server(server)
+        stopped = stop_and_report(server, "the oracle")
     plot = plot_runs(
         {"learned (6 types)": learned.run_dir, "true reward": args.run_dir / "true"},
         args.run_dir / "learning_curves.png",

@@ -14,12 +14,10 @@ import time
 import uuid
 from collections.abc import Sequence
 
-import numpy as np
 import zenoh
 
-from oracle_server.client import FeedbackClient
-from oracle_server.simulator import make_simulator
-from oracle_server.transport import zenoh_config
+from network.asker import FeedbackClient
+from network.zenoh_config import zenoh_config
 from protocol import (
     ComparisonQuery,
     CorrectionQuery,
@@ -34,32 +32,7 @@ from protocol import (
     Reply,
     Segment,
 )
-
-
-def random_segments(env_id: str, n: int, length: int, seed: int) -> list[Segment]:
-    """``n`` segments of random behaviour, each starting a few steps into its own episode."""
-    sim = make_simulator(env_id)
-    sim.action_space.seed(seed)
-    rng = np.random.default_rng(seed)
-    segments: list[Segment] = []
-    while len(segments) < n:
-        obs = sim.reset(seed=int(rng.integers(2**31)))
-        ended = False
-        for _ in range(int(rng.integers(0, 20))):
-            obs, _, terminated, truncated = sim.step(sim.action_space.sample())
-            ended = ended or terminated or truncated
-        if ended:  # the episode ended before the segment could start: try another
-            continue
-        start, observations, actions = sim.snapshot(), [], []
-        for _ in range(length):
-            action = sim.action_space.sample()
-            observations.append(obs)
-            actions.append(action)
-            obs, _, terminated, truncated = sim.step(action)
-            if terminated or truncated:
-                break
-        segments.append(Segment(observations=np.stack(observations), actions=np.stack(actions), start=start))
-    return segments
+from simulation.segments import random_segments
 
 
 def one_query_per_type(env_id: str, segments: Sequence[Segment], prefix: str) -> list[Query]:

@@ -29,11 +29,11 @@ gets the same noise whatever the order or concurrency of queries.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import truncnorm
 
+from common.settings import option
 from protocol import Preference
 
 
@@ -43,18 +43,18 @@ class TeacherConfig:
 
     beta: float = 0.0
     """Noise scale of the paper (0: no noise)."""
-    seed: int = 0
+    seed: int = field(default=0, metadata=option(flag="--teacher-seed"))
     """Teacher seed: with the query id, it fixes every random draw."""
     equal_fraction: float = 0.1
     """Pairs whose values differ by less than this fraction of the value std are "equal"."""
     rationality: float | None = None
-    """Boltzmann rationality of pairwise choices (None: perfectly rational)."""
+    """B-Pref's Boltzmann rationality of pairwise choices (none: perfectly rational)."""
     myopia: float = 1.0
-    """Per-step weight decay towards the segment's start (1: not myopic)."""
+    """B-Pref's per-step weight decay towards the segment's start (1: not myopic)."""
     mistake_prob: float = 0.0
-    """Probability that an item gets a random answer."""
+    """B-Pref's probability that an item gets a random answer."""
     skip_quantile: float = 0.0
-    """Items valued below this quantile are skipped (0: never skip)."""
+    """B-Pref: items valued below this quantile are skipped (0: never skip)."""
 
     def __post_init__(self) -> None:
         if not (self.beta >= 0 and np.isfinite(self.beta)):
@@ -93,6 +93,8 @@ def truncated_normal(
     noisy = (sigma > 0) & (high > low)
     if noisy.any():
         m, s = mean[noisy], sigma[noisy]
+        from scipy.stats import truncnorm  # 1.8 s to import: not on the path of --help or a bad option
+
         out[noisy] = truncnorm.rvs((low[noisy] - m) / s, (high[noisy] - m) / s, loc=m, scale=s, random_state=rng)
     return out
 

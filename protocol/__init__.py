@@ -5,10 +5,10 @@ Imports neither zenoh nor torch: a client or labelling front-end needs only this
 """
 
 from protocol.codec import QUERY_KINDS, REPLY_KINDS, decode, encode
-from protocol.errors import DecodeError, ErrorCode, ProtocolError, ValidationError
+from protocol.errors import AnswerError, DecodeError, ErrorCode, ItemError, ProtocolError, ValidationError
 from protocol.keys import DEFAULT_NAMESPACE, Keys
+from protocol.kinds import ACTING_TYPES, KINDS, PAIR_TYPES, QUERY_TYPES, Asked, Kind, Training, kind_of
 from protocol.messages import (
-    QUERY_TYPES,
     SCHEMA_VERSION,
     AnswererStatus,
     Backend,
@@ -40,12 +40,17 @@ from protocol.messages import (
 )
 
 __all__ = [
+    "ACTING_TYPES",
     "DEFAULT_NAMESPACE",
+    "KINDS",
+    "PAIR_TYPES",
     "QUERY_KINDS",
     "QUERY_TYPES",
     "REPLY_KINDS",
     "SCHEMA_VERSION",
+    "AnswerError",
     "AnswererStatus",
+    "Asked",
     "Backend",
     "ClusterDescription",
     "ComparisonQuery",
@@ -66,7 +71,9 @@ __all__ = [
     "ErrorReply",
     "FeedbackRecord",
     "FeedbackType",
+    "ItemError",
     "Keys",
+    "Kind",
     "Message",
     "Preference",
     "ProtocolError",
@@ -76,7 +83,9 @@ __all__ = [
     "Reply",
     "Segment",
     "SimState",
+    "Training",
     "ValidationError",
     "decode",
     "encode",
+    "kind_of",
 ]

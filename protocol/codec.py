@@ -9,7 +9,7 @@ one ``DecodeError`` whose ``code`` says what class of problem it was.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import msgpack
@@ -19,32 +19,21 @@ import numpy as np
 from protocol import wire_structs
 from protocol.arrays import decode_array, encode_array
 from protocol.errors import DecodeError, ErrorCode, ProtocolError
+from protocol.kinds import KINDS, Asked, Kind
 from protocol.limits import MAX_ARRAY_ELEMENTS, MAX_ITEMS, MAX_MESSAGE_BYTES, MAX_STRING_LENGTH
 from protocol.messages import (
     SCHEMA_VERSION,
     AnswererStatus,
     Backend,
-    ComparisonQuery,
-    ComparisonReply,
     Correction,
-    CorrectionQuery,
-    CorrectionReply,
-    DemonstrationQuery,
-    DemonstrationReply,
     Description,
-    DescriptionQuery,
-    DescriptionReply,
     DescriptivePreference,
-    DescriptivePreferenceQuery,
-    DescriptivePreferenceReply,
     ErrorReply,
     FeedbackRecord,
     FeedbackType,
     Message,
     Preference,
     Query,
-    RatingQuery,
-    RatingReply,
     Reply,
     Segment,
     SimState,
@@ -154,10 +143,6 @@ _Encoder = Callable[[Any], dict[str, Any]]
 _Decoder = Callable[[dict[str, Any]], Any]
 
 
-def _optional(encode: Callable[[Any], Any]) -> Callable[[Any], Any]:
-    return lambda item: None if item is None else encode(item)
-
-
 def _query_codec(
     cls: type,
     items_field: str,
@@ -208,59 +193,49 @@ def _identity(value: Any) -> Any:
     return value
 
 
-_CODECS: dict[str, tuple[type, tuple[_Encoder, _Decoder, set[str]]]] = {
-    "rating.query": (RatingQuery, _query_codec(RatingQuery, "segments", _segment_to_wire, _segment_from_wire)),
-    "comparison.query": (
-        ComparisonQuery,
-        _query_codec(ComparisonQuery, "pairs", _segment_pair_to_wire, _pair_from_wire),
-    ),
-    "demonstration.query": (
-        DemonstrationQuery,
-        _query_codec(DemonstrationQuery, "starts", _sim_state_to_wire, _sim_state_from_wire, extra=("horizon",)),
-    ),
-    "correction.query": (
-        CorrectionQuery,
-        _query_codec(CorrectionQuery, "segments", _segment_to_wire, _segment_from_wire),
-    ),
-    "description.query": (
-        DescriptionQuery,
-        _query_codec(DescriptionQuery, "segments", _segment_to_wire, _segment_from_wire),
-    ),
-    "descriptive_preference.query": (
-        DescriptivePreferenceQuery,
-        _query_codec(DescriptivePreferenceQuery, "pairs", _segment_pair_to_wire, _pair_from_wire),
-    ),
-    "rating.reply": (RatingReply, _reply_codec(RatingReply, "ratings", _identity, _identity)),
-    "comparison.reply": (
-        ComparisonReply,
-        _reply_codec(ComparisonReply, "preferences", lambda p: p.value, lambda v: _enum("preference", Preference, v)),
-    ),
-    "demonstration.reply": (
-        DemonstrationReply,
-        _reply_codec(DemonstrationReply, "demonstrations", _segment_to_wire, _segment_from_wire),
-    ),
-    "correction.reply": (
-        CorrectionReply,
-        _reply_codec(CorrectionReply, "corrections", _correction_to_wire, _correction_from_wire),
-    ),
-    "description.reply": (
-        DescriptionReply,
-        _reply_codec(DescriptionReply, "descriptions", _description_to_wire, _description_from_wire),
-    ),
-    "descriptive_preference.reply": (
-        DescriptivePreferenceReply,
-        _reply_codec(
-            DescriptivePreferenceReply,
-            "preferences",
-            _descriptive_preference_to_wire,
-            _descriptive_preference_from_wire,
-        ),
-    ),
+_ANSWERED_CODECS: dict[FeedbackType, tuple[Callable[[Any], Any], Callable[[Any], Any]]] = {
+    FeedbackType.RATING: (_identity, _identity),
+    FeedbackType.COMPARISON: (lambda p: p.value, lambda v: _enum("preference", Preference, v)),
+    FeedbackType.DEMONSTRATION: (_segment_to_wire, _segment_from_wire),
+    FeedbackType.CORRECTION: (_correction_to_wire, _correction_from_wire),
+    FeedbackType.DESCRIPTION: (_description_to_wire, _description_from_wire),
+    FeedbackType.DESCRIPTIVE_PREFERENCE: (_descriptive_preference_to_wire, _descriptive_preference_from_wire),
 }
+"""How one answer of each type travels (None, a skipped item, is handled around it)."""
+_ASKED_CODECS: dict[Asked, tuple[Callable[[Any], Any], Callable[[Any], Any]]] = {
+    Asked.SEGMENT: (_segment_to_wire, _segment_from_wire),
+    Asked.PAIR: (_segment_pair_to_wire, _pair_from_wire),
+    Asked.START: (_sim_state_to_wire, _sim_state_from_wire),
+}
+"""How one asked item travels, by what it is (the kinds table says which each type asks)."""
+_QUERY_EXTRA: dict[FeedbackType, tuple[str, ...]] = {FeedbackType.DEMONSTRATION: ("horizon",)}
+"""Query fields beside the items (plain msgpack values)."""
+
+MessageCodec = tuple[type, tuple[_Encoder, _Decoder, set[str]]]
+"""A message class, its encoder and decoder, and its wire fields."""
+ItemCodec = tuple[Callable[[Any], Any], Callable[[Any], Any]]
+"""How one item of a message travels: to the wire, and back."""
+
+
+def build_codecs(kinds: Iterable[Kind], answered: Mapping[Any, ItemCodec]) -> dict[str, MessageCodec]:
+    """The query and reply codecs of each kind: queries from what their items are (``Asked``),
+    replies from ``answered``, each type's answer codec (``KeyError`` names a type without one)."""
+    codecs: dict[str, MessageCodec] = {}
+    for kind in kinds:
+        extra = _QUERY_EXTRA.get(kind.feedback_type, ())
+        codecs[kind.query_kind] = (kind.query, _query_codec(kind.query, kind.asked.value, *_ASKED_CODECS[kind.asked],
+                                                            extra=extra))  # fmt: skip
+        if kind.feedback_type not in answered:
+            raise KeyError(f"no answer codec for {kind.feedback_type}: add one to codec._ANSWERED_CODECS")
+        codecs[kind.reply_kind] = (kind.reply, _reply_codec(kind.reply, kind.answered, *answered[kind.feedback_type]))
+    return codecs
+
+
+_CODECS = build_codecs(KINDS.values(), _ANSWERED_CODECS)
 _KIND_OF: dict[type, str] = {cls: kind for kind, (cls, _) in _CODECS.items()}
 
-QUERY_KINDS: dict[FeedbackType, str] = {t: f"{t.value}.query" for t in FeedbackType}
-REPLY_KINDS: dict[FeedbackType, str] = {t: f"{t.value}.reply" for t in FeedbackType}
+QUERY_KINDS: dict[FeedbackType, str] = {t: kind.query_kind for t, kind in KINDS.items()}
+REPLY_KINDS: dict[FeedbackType, str] = {t: kind.reply_kind for t, kind in KINDS.items()}
 
 
 def _to_wire(message: Message) -> dict[str, Any]:

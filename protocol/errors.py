@@ -47,6 +47,10 @@ class ProtocolError(Exception):
     def message(self) -> str:
         return str(self.args[0])
 
+    def __reduce__(self) -> tuple[object, ...]:
+        # Errors cross process boundaries (simulation workers raise them): rebuild with every field.
+        return (type(self), (self.message, self.code, self.query_id))
+
 
 class DecodeError(ProtocolError):
     """The bytes could not be turned into a valid message (always ``bad_request`` unless a more
@@ -55,3 +59,28 @@ class DecodeError(ProtocolError):
 
 class ValidationError(ProtocolError):
     """A message was constructed with fields that break the schema (shape, dtype, range)."""
+
+
+class AnswerError(ProtocolError):
+    """A well-formed query that this answerer cannot answer (another environment, a type it does not
+    serve, a segment that does not replay, no expert): answerers raise it, the service replies with
+    its code. The oracle and the labelling server raise the same type."""
+
+    def __init__(self, code: ErrorCode, message: str, query_id: str | None = None) -> None:
+        super().__init__(message, code, query_id)
+
+    def __reduce__(self) -> tuple[object, ...]:
+        return (type(self), (self.code, self.message, self.query_id))
+
+
+class ItemError(AnswerError):
+    """One item of a query cannot be answered; carries the item's index (its message names it)."""
+
+    def __init__(self, index: int, detail: str, code: ErrorCode = ErrorCode.SEGMENT_DOES_NOT_REPLAY) -> None:
+        super().__init__(code, f"item {index}: {detail}")
+        self.index = index
+        self.detail = detail
+        """What is wrong with the item, without its index."""
+
+    def __reduce__(self) -> tuple[object, ...]:
+        return (type(self), (self.index, self.detail, self.code))

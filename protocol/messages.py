@@ -293,14 +293,6 @@ def _check_pairs(name: str, pairs: object) -> None:
 Query = (
     RatingQuery | ComparisonQuery | DemonstrationQuery | CorrectionQuery | DescriptionQuery | DescriptivePreferenceQuery
 )
-QUERY_TYPES: dict[FeedbackType, type] = {
-    FeedbackType.RATING: RatingQuery,
-    FeedbackType.COMPARISON: ComparisonQuery,
-    FeedbackType.DEMONSTRATION: DemonstrationQuery,
-    FeedbackType.CORRECTION: CorrectionQuery,
-    FeedbackType.DESCRIPTION: DescriptionQuery,
-    FeedbackType.DESCRIPTIVE_PREFERENCE: DescriptivePreferenceQuery,
-}
 
 
 @dataclass(frozen=True)

@@ -260,21 +260,23 @@ def _replies(convert: Callable[[Any], Any]) -> Callable[[list[Any]], tuple[Any, 
     return lambda items: tuple(None if item is None else convert(item) for item in items)
 
 
+_QUERIES: dict[type, Callable[[Any], Message]] = {
+    WireRatingQuery: lambda w: RatingQuery(w.query_id, w.env_id, segments=tuple(map(_segment, w.segments))),
+    WireComparisonQuery: lambda w: ComparisonQuery(w.query_id, w.env_id, pairs=tuple(map(_pair, w.pairs))),
+    WireDemonstrationQuery: lambda w: DemonstrationQuery(
+        w.query_id, w.env_id, starts=tuple(map(_sim_state, w.starts)), horizon=w.horizon
+    ),
+    WireCorrectionQuery: lambda w: CorrectionQuery(w.query_id, w.env_id, segments=tuple(map(_segment, w.segments))),
+    WireDescriptionQuery: lambda w: DescriptionQuery(w.query_id, w.env_id, segments=tuple(map(_segment, w.segments))),
+    WireDescriptivePreferenceQuery: lambda w: DescriptivePreferenceQuery(
+        w.query_id, w.env_id, pairs=tuple(map(_pair, w.pairs))
+    ),
+}
+"""The message of each query struct."""
+
+
 def _query(wire: Any) -> Message:
-    if type(wire) is WireRatingQuery:
-        return RatingQuery(wire.query_id, wire.env_id, segments=tuple(map(_segment, wire.segments)))
-    if type(wire) is WireComparisonQuery:
-        return ComparisonQuery(wire.query_id, wire.env_id, pairs=tuple(map(_pair, wire.pairs)))
-    if type(wire) is WireDemonstrationQuery:
-        return DemonstrationQuery(
-            wire.query_id, wire.env_id, starts=tuple(map(_sim_state, wire.starts)), horizon=wire.horizon
-        )
-    if type(wire) is WireCorrectionQuery:
-        return CorrectionQuery(wire.query_id, wire.env_id, segments=tuple(map(_segment, wire.segments)))
-    if type(wire) is WireDescriptionQuery:
-        return DescriptionQuery(wire.query_id, wire.env_id, segments=tuple(map(_segment, wire.segments)))
-    assert type(wire) is WireDescriptivePreferenceQuery
-    return DescriptivePreferenceQuery(wire.query_id, wire.env_id, pairs=tuple(map(_pair, wire.pairs)))
+    return _QUERIES[type(wire)](wire)
 
 
 _segments = _replies(_segment)
@@ -283,20 +285,25 @@ _descriptions = _replies(_description)
 _descriptive_preferences = _replies(_descriptive_preference)
 
 
+_REPLIES: dict[type, Callable[[Any], Message]] = {
+    WireRatingReply: lambda w: RatingReply(w.query_id, w.answerer, ratings=tuple(w.ratings)),
+    WireComparisonReply: lambda w: ComparisonReply(w.query_id, w.answerer, preferences=tuple(w.preferences)),
+    WireDemonstrationReply: lambda w: DemonstrationReply(
+        w.query_id, w.answerer, demonstrations=_segments(w.demonstrations)
+    ),
+    WireCorrectionReply: lambda w: CorrectionReply(w.query_id, w.answerer, corrections=_corrections(w.corrections)),
+    WireDescriptionReply: lambda w: DescriptionReply(
+        w.query_id, w.answerer, descriptions=_descriptions(w.descriptions)
+    ),
+    WireDescriptivePreferenceReply: lambda w: DescriptivePreferenceReply(
+        w.query_id, w.answerer, preferences=_descriptive_preferences(w.preferences)
+    ),
+}
+"""The message of each reply struct."""
+
+
 def _reply(wire: Any) -> Message:
-    if type(wire) is WireRatingReply:
-        return RatingReply(wire.query_id, wire.answerer, ratings=tuple(wire.ratings))
-    if type(wire) is WireComparisonReply:
-        return ComparisonReply(wire.query_id, wire.answerer, preferences=tuple(wire.preferences))
-    if type(wire) is WireDemonstrationReply:
-        return DemonstrationReply(wire.query_id, wire.answerer, demonstrations=_segments(wire.demonstrations))
-    if type(wire) is WireCorrectionReply:
-        return CorrectionReply(wire.query_id, wire.answerer, corrections=_corrections(wire.corrections))
-    if type(wire) is WireDescriptionReply:
-        return DescriptionReply(wire.query_id, wire.answerer, descriptions=_descriptions(wire.descriptions))
-    assert type(wire) is WireDescriptivePreferenceReply
-    preferences = _descriptive_preferences(wire.preferences)
-    return DescriptivePreferenceReply(wire.query_id, wire.answerer, preferences=preferences)
+    return _REPLIES[type(wire)](wire)
 
 
 def _message(wire: Any) -> Message:

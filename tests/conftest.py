@@ -1,4 +1,4 @@
-"""Shared fixtures: tiny experts trained once per test session, and free loopback ports."""
+"""Shared fixtures: tiny experts trained once per test session."""
 
 from __future__ import annotations
 
@@ -10,13 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from oracle_server.training import train_expert
-from oracle_server.transport import free_port
-
-__all__ = ["TEST_ENV", "free_port"]
-
-TEST_ENV = "Hopper-v5"
-"""The environment most oracle tests run on (cheap, and it terminates, which tests edge cases)."""
+from experts.training import train_expert
+from tests.support import TEST_ENV
 
 
 @pytest.fixture(scope="session")

@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -31,6 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from bench.calibration_cache import keep_calibration, seed_calibration
 from bench.learning.configs import CONFIGS, PEER, config_args, is_learned, needs_oracle
 from bench.learning.curves import downsampled_progress
 
@@ -102,24 +101,17 @@ def _ends_with_newline(path: Path) -> bool:
 
 # -- child processes -------------------------------------------------------------------------------
 
-_PR_SET_PDEATHSIG = 1
 _children: set[subprocess.Popen[bytes]] = set()
 _children_lock = threading.Lock()
 _stopping = threading.Event()
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-
-
 def _spawn(command: Sequence[str], log: Path) -> subprocess.Popen[bytes]:
     """Start ``command`` in a process group of its own (so its own children can be stopped with it),
-    killed by the kernel if this driver dies first."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("ab") as out:
-        process = subprocess.Popen(
-            list(command), stdout=out, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent
-        )
+    stopped by the kernel if this driver dies first; remembered, so that a signal stops them all."""
+    from network.processes import spawn
+
+    process = spawn(command, log_path=log)
     with _children_lock:
         _children.add(process)
     return process
@@ -155,35 +147,29 @@ def oracle_for(cell: Cell, run_dir: Path, settings: GridSettings) -> Iterator[st
     if not needs_oracle(cell.config):
         yield None
         return
-    from learner_client.demo import wait_for_oracle
-    from oracle_server.cli import server_command
-    from oracle_server.transport import free_port
+    from network.processes import oracle_command, wait_until_answering
+    from network.zenoh_config import free_port
 
     port = free_port()
     state_dir = run_dir / "oracle_state"
-    cached = settings.runs_dir / "calibration_cache" / cell.env_id / "calibration.npz"
-    own = state_dir / cell.env_id / "calibration.npz"
-    if cached.is_file() and not own.is_file():
-        own.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(cached, own)
-    command = server_command(
+    cache = settings.runs_dir / "calibration_cache"
+    seed_calibration(cache, state_dir, cell.env_id)
+    command = oracle_command(
         cell.env_id, port=port, answerer_id=f"grid-{cell.seed}", expert_dir=_shipped_expert_dir(), state_dir=state_dir,
         extra=["--teacher-seed", str(cell.seed), *settings.oracle_args],
     )  # fmt: skip
     server = _spawn(command, run_dir / "oracle.log")
     endpoint = f"tcp/127.0.0.1:{port}"
     try:
-        wait_for_oracle(endpoint, cell.env_id, timeout_s=ORACLE_READY_S)
-        if own.is_file():  # copied back each time: an oracle whose experts changed rebuilt it
-            cached.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy(own, cached)
+        wait_until_answering(endpoint, cell.env_id, process=server, timeout_s=ORACLE_READY_S)
+        keep_calibration(cache, state_dir, cell.env_id)
         yield endpoint
     finally:
         _stop(server)
 
 
 def _shipped_expert_dir() -> Path:
-    from oracle_server.experts import SHIPPED_EXPERT_DIR
+    from experts.loading import SHIPPED_EXPERT_DIR
 
     return SHIPPED_EXPERT_DIR
 

@@ -39,7 +39,7 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from oracle_server.expert_recipes import load_recipes
+    from experts.recipes import load_recipes
 
     torch.set_num_threads(1)
     recipe = load_recipes()[env_id]

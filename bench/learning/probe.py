@@ -1,5 +1,5 @@
 """What each type's reward model of a run thinks of behaviour of three qualities, and how the joint
-reward weighs them: the diagnosis behind the validation gates (``learner_client/validation.py``).
+reward weighs them: the diagnosis behind the validation gates (``learner_client/reward/validation.py``).
 
 Rolls out random actions, the run's own final policy (stochastic, as it trains) and the first
 shipped expert, scores every step with the run's saved reward models (``reward_models.npz``), and
@@ -25,7 +25,7 @@ Policy = Callable[[np.ndarray], np.ndarray]
 
 def rollout(env_id: str, policy: Policy, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``steps`` steps of ``policy`` (reset on episode ends): observations, actions, true rewards."""
-    from oracle_server.simulator import make_simulator
+    from simulation.simulators import make_simulator
 
     sim = make_simulator(env_id)
     observations, actions, rewards = [], [], []
@@ -45,9 +45,9 @@ def rollout(env_id: str, policy: Policy, steps: int, seed: int) -> tuple[np.ndar
 
 
 def behaviours(run_dir: Path, env_id: str, steps: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    from learner_client.evaluation import observation_normaliser
-    from learner_client.run import ALGORITHMS
-    from oracle_server.experts import SHIPPED_EXPERT_DIR, load_expert
+    from experts.loading import SHIPPED_EXPERT_DIR, load_expert
+    from learner_client.agent.evaluation import observation_normaliser
+    from learner_client.agent.run import ALGORITHMS
 
     config = json.loads((run_dir / "config.json").read_text())
     agent = ALGORITHMS[config["algorithm"]].load(run_dir / "agent.zip", device="cpu")
@@ -62,8 +62,8 @@ def behaviours(run_dir: Path, env_id: str, steps: int) -> dict[str, tuple[np.nda
 
 
 def probe(run_dir: Path, steps: int = 2000) -> str:
-    from learner_client.feedback_process import EncoderSpec, load_model_message, snapshot_from
-    from learner_client.joint_reward import Combination, JointReward, combine
+    from learner_client.messages import EncoderSpec, load_model_message, snapshot_from
+    from learner_client.reward.joint import Combination, JointReward, combine
 
     config = json.loads((run_dir / "config.json").read_text())
     env_id = config["env_id"]

@@ -52,7 +52,7 @@ def iqm_with_interval(values: Sequence[float], seed: int = 0) -> tuple[float, fl
 
 def reference_returns(env_id: str) -> dict[str, float]:
     """The shipped experts' mean return and random actions' (their committed evaluation)."""
-    from oracle_server.experts import SHIPPED_EXPERT_DIR
+    from experts.loading import SHIPPED_EXPERT_DIR
 
     path = SHIPPED_EXPERT_DIR / env_id / "evaluation.json"
     if not path.is_file():

@@ -8,13 +8,14 @@ import random
 import time
 
 import protocol as p
+from network.asker import FeedbackClient
 from oracle_server.ask import one_query_per_type
-from oracle_server.client import FeedbackClient
 from protocol import ErrorCode, FeedbackType
 from protocol.limits import MAX_MESSAGE_BYTES
-from tests.conftest import TEST_ENV
-from tests.integration.bad_queries import BAD_REQUEST, CASES, PHYSICS_SIZE, QUERY_ID, base_query, tampered
-from tests.integration.conftest import MAIN_ANSWERER, pack, to_wire
+from tests.support import TEST_ENV
+from tests.support.bad_queries import BAD_REQUEST, CASES, PHYSICS_SIZE, QUERY_ID, base_query, tampered
+from tests.support.messages import pack, to_wire
+from tests.support.servers import MAIN_ANSWERER
 
 
 def assert_still_serving(client: FeedbackClient, segments: list[p.Segment], tag: str) -> None:

@@ -20,14 +20,14 @@ import pytest
 import zenoh
 
 import protocol as p
+from network.asker import FeedbackClient
 from oracle_server.ask import one_query_per_type
-from oracle_server.client import FeedbackClient
-from oracle_server.simulator import make_simulator, replay
 from protocol import FeedbackType, Keys
-from tests.conftest import TEST_ENV
-from tests.integration.bad_queries import CASES, Bad
-from tests.integration.conftest import ServerProcess, open_session, running_labelling_server, running_server
-from tests.integration.people import ScriptedPerson
+from simulation.simulators import make_simulator, replay
+from tests.support import TEST_ENV
+from tests.support.bad_queries import CASES, Bad
+from tests.support.people import ScriptedPerson
+from tests.support.servers import ServerProcess, open_session, running_labelling_server, running_server
 
 pytestmark = pytest.mark.slow
 

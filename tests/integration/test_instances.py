@@ -14,12 +14,12 @@ import pytest
 import zenoh
 
 import protocol as p
+from network.asker import FeedbackClient, NoAnswererError
+from network.zenoh_config import MSGPACK
 from oracle_server.ask import one_query_per_type
-from oracle_server.client import FeedbackClient, NoAnswererError
-from oracle_server.transport import MSGPACK
 from protocol import ErrorCode, FeedbackType
-from tests.conftest import TEST_ENV
-from tests.integration.conftest import open_session, running_server, start_server, stop_server, wait_ready
+from tests.support import TEST_ENV
+from tests.support.servers import open_session, running_server, start_server, stop_server, wait_ready
 
 NO_EXPERTS = ("--workers", "1")
 """A server without ``--expert-dir`` and one worker: the cheapest to start."""

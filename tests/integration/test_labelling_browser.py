@@ -20,8 +20,8 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import TEST_ENV
-from tests.integration.conftest import ServerProcess, running_labelling_server
+from tests.support import TEST_ENV
+from tests.support.servers import ServerProcess, running_labelling_server
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 

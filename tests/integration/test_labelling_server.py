@@ -12,10 +12,11 @@ from pathlib import Path
 import pytest
 
 import protocol as p
-from oracle_server.client import FeedbackClient
+from network.asker import FeedbackClient
 from protocol import ErrorCode, FeedbackType
-from tests.conftest import TEST_ENV
-from tests.integration.conftest import (
+from tests.support import TEST_ENV
+from tests.support.people import PageClient
+from tests.support.servers import (
     ServerProcess,
     open_session,
     running_labelling_server,
@@ -23,7 +24,6 @@ from tests.integration.conftest import (
     stop_server,
     wait_ready,
 )
-from tests.integration.people import PageClient
 
 pytestmark = pytest.mark.slow
 

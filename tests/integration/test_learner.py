@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import sqlite3
 import subprocess
 import sys
@@ -17,47 +16,13 @@ from pathlib import Path
 import pytest
 
 import protocol as p
-from learner_client.records import read_export
-from tests.conftest import TEST_ENV, free_port
-from tests.integration.conftest import ServerProcess
+from learner_client.feedback.records import read_export
+from network.zenoh_config import free_port
+from tests.support import TEST_ENV
+from tests.support.learners import run_learner
+from tests.support.servers import ServerProcess
 
 pytestmark = pytest.mark.slow
-
-SMALL_LEARNER = (
-    "--n-envs", "2",
-    "--segment-length", "20",
-    "--items-per-query", "4",
-    "--type-choice", "round_robin",
-    "--reward-hidden", "32,32",
-    "--reward-round-seconds", "2",
-    "--checkpoint-every", "2000",
-    "--no-progress",
-)  # fmt: skip
-
-
-def run_learner(run_dir: Path, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
-    command = [
-        sys.executable,
-        "-m",
-        "learner_client.cli",
-        "--env",
-        TEST_ENV,
-        "--run-dir",
-        str(run_dir),
-        *SMALL_LEARNER,
-        *args,
-    ]
-    result = subprocess.run(
-        command,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=run_dir.parent,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    assert result.returncode == 0, f"learner-client exited with {result.returncode}:\n{result.stdout}\n{result.stderr}"
-    return result
-
 
 def queries(run_dir: Path) -> list[dict[str, object]]:
     with sqlite3.connect(run_dir / "feedback.sqlite") as db:

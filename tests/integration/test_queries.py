@@ -11,13 +11,13 @@ import pytest
 import zenoh
 
 import protocol as p
+from network.asker import FeedbackClient
 from oracle_server.ask import one_query_per_type
-from oracle_server.client import FeedbackClient
-from oracle_server.simulator import make_simulator, replay
 from protocol import FeedbackType
 from protocol.codec import REPLY_CLASSES
-from tests.conftest import TEST_ENV
-from tests.integration.conftest import MAIN_ANSWERER
+from simulation.simulators import make_simulator, replay
+from tests.support import TEST_ENV
+from tests.support.servers import MAIN_ANSWERER
 
 REPLY_TYPES: dict[FeedbackType, type] = {cls.feedback_type: cls for cls in REPLY_CLASSES}
 ITEMS_FIELD = {

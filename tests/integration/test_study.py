@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import TEST_ENV
-from tests.integration.conftest import running_labelling_server, running_server
-from tests.integration.people import ScriptedPerson
-from tests.integration.test_learner import run_learner
+from tests.support import TEST_ENV
+from tests.support.learners import run_learner
+from tests.support.people import ScriptedPerson
+from tests.support.servers import running_labelling_server, running_server
 
 pytestmark = pytest.mark.slow
 

@@ -9,9 +9,9 @@ import pytest
 from PIL import Image
 
 from labelling_server.render import RenderPool, clip_key, render_clip, sprite_sheet
-from oracle_server.ask import random_segments
-from oracle_server.simulator import make_simulator
-from tests.conftest import TEST_ENV
+from simulation.segments import random_segments
+from simulation.simulators import make_simulator
+from tests.support import TEST_ENV
 
 
 @pytest.mark.parametrize("env_id", [TEST_ENV, "merge-v0", "sweep-into-v3"])

@@ -7,90 +7,16 @@ error, or ratings. No oracle is needed to test retries, failures and ``feedback/
 
 from __future__ import annotations
 
-import threading
 import time
-from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
 import protocol as p
-from learner_client.dispatcher import DispatchConfig, QueryDispatcher
-from learner_client.records import FeedbackStore, Origin, QueryStatus
-from oracle_server.transport import MSGPACK, free_port, zenoh_config
-
-ENV = "Hopper-v5"
-
-
-def segment(seed: int = 0) -> p.Segment:
-    rng = np.random.default_rng(seed)
-    start = p.SimState(p.Backend.MUJOCO, elapsed_steps=0, physics=rng.normal(size=30))
-    return p.Segment(rng.normal(size=(5, 11)), rng.normal(size=(5, 3)), start)
-
-
-def rating_query(query_id: str, n: int = 2) -> p.RatingQuery:
-    return p.RatingQuery(query_id, ENV, segments=tuple(segment(i) for i in range(n)))
-
-
-class ScriptedAnswerer:
-    """Answers rating queries with ``script(query, call_number)`` (a Reply or ErrorReply)."""
-
-    def __init__(self, session: zenoh.Session, script: Callable[[p.RatingQuery, int], object]) -> None:
-        keys = p.Keys()
-        self.calls = 0
-        self.script = script
-        status = p.AnswererStatus("scripted", ENV, (p.FeedbackType.RATING,), time.time())
-        self._entities = [
-            session.liveliness().declare_token(keys.alive(ENV, "scripted")),
-            session.declare_queryable(keys.status(ENV, "scripted"), lambda q: q.reply(q.key_expr, p.encode(status))),
-            session.declare_queryable(keys.query(ENV, p.FeedbackType.RATING, "scripted"), self._answer),
-        ]
-
-    def _answer(self, query: zenoh.Query) -> None:
-        with query:
-            self.calls += 1
-            message = p.decode(query.payload.to_bytes())  # type: ignore[union-attr]
-            assert isinstance(message, p.RatingQuery)
-            query.reply(query.key_expr, p.encode(self.script(message, self.calls)), encoding=MSGPACK)  # type: ignore[arg-type]
-
-    def close(self) -> None:
-        for entity in self._entities:
-            entity.undeclare()
-
-
-@pytest.fixture
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    """Two peer sessions connected over loopback: (learner, answerer)."""
-    port = free_port()
-    with (
-        zenoh.open(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"])) as answerer_side,
-        zenoh.open(zenoh_config("peer", connect=[f"tcp/127.0.0.1:{port}"])) as learner_side,
-    ):
-        time.sleep(0.5)  # let the peers connect
-        yield learner_side, answerer_side
-
-
-class Answers:
-    def __init__(self) -> None:
-        self.got: list[tuple[p.Query, p.Reply]] = []
-        self.event = threading.Event()
-
-    def __call__(self, query: p.Query, reply: p.Reply) -> None:
-        self.got.append((query, reply))
-        self.event.set()
-
-
-def wait_until(condition: Callable[[], bool], timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail("condition not met in time")
-        time.sleep(0.05)
-
-
-FAST = DispatchConfig(timeout_s=5.0, max_attempts=3, backoff_s=0.1, workers=2, answerer_refresh_s=0.5)
+from learner_client.feedback.dispatcher import QueryDispatcher
+from learner_client.feedback.records import FeedbackStore, Origin, QueryStatus
+from tests.support.answerers import ENV, FAST, Answers, ScriptedAnswerer, rating_query, wait_until
 
 
 def test_overloaded_is_retried_then_answered(sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path) -> None:

@@ -14,13 +14,14 @@ import pytest
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from learner_client.callback import relabel_replay_buffer
-from learner_client.envs import LearnedRewardVecEnv, RecordedSegment, RecordingEnv, SegmentPool, random_rollout_from
-from learner_client.joint_reward import JointReward
-from oracle_server.simulator import make_simulator, replay
+from learner_client.agent.callback import relabel_replay_buffer
+from learner_client.agent.envs import LearnedRewardVecEnv, RecordingEnv
+from learner_client.reward.joint import JointReward
+from learner_client.segments import RecordedSegment, SegmentPool, random_rollout_from
 from protocol import Backend, FeedbackType
-from tests.conftest import TEST_ENV
-from tests.learner_client.test_selection import exact_joint_reward, linear_snapshot, on_feature, recorded
+from simulation.simulators import make_simulator, replay
+from tests.support import TEST_ENV
+from tests.support.rewards import exact_joint_reward, linear_snapshot, on_feature, recorded
 
 HIGHWAY_ENV = "highway-fast-v0"
 TOLERANCE = {"rtol": 1e-5, "atol": 1e-5}

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from learner_client.agent.evaluation import evaluate_run
 from learner_client.cli import main
-from learner_client.evaluation import evaluate_run
 
 
 def test_a_directory_without_a_run_is_refused_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

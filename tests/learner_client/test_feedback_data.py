@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from learner_client.envs import random_rollout_from
-from learner_client.feedback_data import (
+from learner_client.reward.labels import (
+    LABELLERS,
     PREFERENCE_TARGET,
     LabelledItems,
     PairSet,
@@ -14,8 +14,8 @@ from learner_client.feedback_data import (
     labelled_items,
     rating_target,
 )
-from learner_client.reward_model import FeatureEncoder
-from oracle_server.ask import random_segments
+from learner_client.reward.model import FeatureEncoder
+from learner_client.segments import random_rollout_from
 from protocol import (
     Backend,
     ClusterDescription,
@@ -41,6 +41,7 @@ from protocol import (
     Segment,
     SimState,
 )
+from simulation.segments import random_segments
 
 ENV = "Hopper-v5"
 OBS_DIM, ACT_DIM = 11, 3
@@ -319,3 +320,7 @@ def test_labelled_items_fit_the_dataset_of_their_type(segments: list[Segment], e
     arrays = dataset.arrays()
     assert np.array_equal(arrays["x1"][1], _features(encoder, segments[1])) and dataset.unlabelled == 1
     assert np.allclose(arrays["w1"].sum(axis=1), 1.0)
+
+
+def test_every_feedback_type_has_a_labeller() -> None:
+    assert set(LABELLERS) == set(FeedbackType)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner_client.joint_reward import (
+from learner_client.reward.joint import (
     REWARD_SHIFT,
     VARIANCE_FLOOR,
     Combination,
@@ -14,7 +14,7 @@ from learner_client.joint_reward import (
     RewardSnapshot,
     combine,
 )
-from learner_client.reward_model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
+from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from protocol import FeedbackType
 
 OBS_DIM, ACT_DIM = 5, 2

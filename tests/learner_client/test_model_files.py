@@ -7,14 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from learner_client.feedback_process import (
-    EncoderSpec,
-    ModelMessage,
-    load_model_message,
-    save_model_message,
-    snapshot_from,
-)
-from learner_client.reward_model import MaskedMLP, RewardNetConfig
+from learner_client.messages import EncoderSpec, ModelMessage, load_model_message, save_model_message, snapshot_from
+from learner_client.reward.model import MaskedMLP, RewardNetConfig
 from protocol import FeedbackType
 
 

@@ -12,15 +12,13 @@ import zenoh
 
 import protocol as p
 from learner_client.config import FeedbackSchedule
-from learner_client.dispatcher import QueryDispatcher
-from learner_client.envs import RecordedSegment, SegmentPool
-from learner_client.joint_reward import JointReward
-from learner_client.planner import QueryPlanner
-from learner_client.records import FeedbackStore
-from learner_client.selection import SegmentChoice, TypeChoice, TypeChooser
-from tests.learner_client.test_dispatcher import FAST, Answers, ScriptedAnswerer, sessions, wait_until
-
-__all__ = ["sessions"]  # the fixture, used by name
+from learner_client.feedback.dispatcher import QueryDispatcher
+from learner_client.feedback.planner import QueryPlanner
+from learner_client.feedback.records import FeedbackStore
+from learner_client.feedback.selection import SegmentChoice, TypeChoice, TypeChooser
+from learner_client.reward.joint import JointReward
+from learner_client.segments import RecordedSegment, SegmentPool
+from tests.support.answerers import FAST, Answers, ScriptedAnswerer, wait_until
 
 
 def recorded(seed: int) -> RecordedSegment:

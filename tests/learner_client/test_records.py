@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from learner_client.records import FeedbackStore, Origin, QueryStatus, item_count, read_export
+from learner_client.feedback.records import FeedbackStore, Origin, QueryStatus, item_count, read_export
 from protocol import (
     Backend,
     ComparisonQuery,

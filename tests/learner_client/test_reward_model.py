@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from learner_client.losses import preference_loss, regression_loss, set_values
-from learner_client.reward_model import (
+from learner_client.reward.losses import preference_loss, regression_loss, set_values
+from learner_client.reward.model import (
     FeatureEncoder,
     MaskedMLP,
     RewardNetConfig,

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from learner_client.feedback_data import PairSet
-from learner_client.joint_reward import Combination, JointReward
-from learner_client.losses import regression_loss, set_values
-from learner_client.reward_model import FeatureEncoder, RewardNetConfig
-from learner_client.trainer import RewardTrainer, TrainerConfig
+from learner_client.reward.joint import Combination, JointReward
+from learner_client.reward.labels import PairSet
+from learner_client.reward.losses import regression_loss, set_values
+from learner_client.reward.model import FeatureEncoder, RewardNetConfig
+from learner_client.reward.trainer import RewardTrainer, TrainerConfig
 from protocol import (
     Backend,
     ComparisonQuery,

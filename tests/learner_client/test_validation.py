@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from learner_client.validation import MAX_PAIRS, gates, latest_rows, pairwise_agreement, regression_agreement
+from learner_client.reward.validation import MAX_PAIRS, gates, latest_rows, pairwise_agreement, regression_agreement
 from protocol import FeedbackType
 
 R, C, D = FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.DEMONSTRATION

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import re
 import shutil
 from collections.abc import Iterator
@@ -12,11 +11,9 @@ import numpy as np
 import pytest
 from threadpoolctl import ThreadpoolController
 
-from oracle_server.ask import one_query_per_type, random_segments
+from oracle_server.ask import one_query_per_type
 from oracle_server.config import OracleConfig
-from oracle_server.ground_truth import discounted_return
-from oracle_server.oracle import Oracle, OracleError
-from oracle_server.simulator import MujocoSimulator, make_simulator, replay
+from oracle_server.oracle import HANDLERS, Oracle
 from oracle_server.teacher import TeacherConfig
 from protocol import (
     Backend,
@@ -39,8 +36,11 @@ from protocol import (
     SimState,
     encode,
 )
-from tests.conftest import TEST_ENV
-from tests.oracle_server.helpers import oracle_config, true_return, truncated, with_observations
+from protocol.errors import AnswerError
+from simulation.segments import discounted_return, random_segments
+from simulation.simulators import MujocoSimulator, make_simulator, replay
+from tests.support import TEST_ENV
+from tests.support.recordings import oracle_config, true_return, truncated, with_observations, with_world
 
 # --- fixtures ----------------------------------------------------------------------------------
 
@@ -80,12 +80,12 @@ def demonstrations(oracle: Oracle, segments: list[Segment]) -> tuple[Segment, ..
 def _ask(oracle: Oracle, query: object) -> object:
     """Answer, then wait for the cluster thread, so that the next query sees a settled model."""
     reply = oracle.answer(query)  # type: ignore[arg-type]
-    oracle.clusters.flush()
+    oracle.world.clusters.flush()
     return reply
 
 
-def _error(oracle: Oracle, query: object) -> OracleError:
-    with pytest.raises(OracleError) as caught:
+def _error(oracle: Oracle, query: object) -> AnswerError:
+    with pytest.raises(AnswerError) as caught:
         oracle.answer(query)  # type: ignore[arg-type]
     return caught.value
 
@@ -131,11 +131,11 @@ def test_rating_is_the_bin_of_the_replayed_discounted_return(
     oracle: Oracle, sim: MujocoSimulator, segments: list[Segment], demonstrations: tuple[Segment, ...]
 ) -> None:
     asked = (*segments, *demonstrations)
-    oracle.clusters.flush()
-    bins = oracle.rating_bins()
+    oracle.world.clusters.flush()
+    bins = oracle.window.bins()
     reply = _ask(oracle, RatingQuery("rating-bins", TEST_ENV, segments=asked))
     assert isinstance(reply, RatingReply)
-    expected = [bins.rating(true_return(sim, s, oracle.calibration.gamma)) for s in asked]
+    expected = [bins.rating(true_return(sim, s, oracle.world.calibration.gamma)) for s in asked]
     assert list(reply.ratings) == expected
     assert all(isinstance(r, int) and 1 <= r <= 10 for r in reply.ratings)
     assert len(set(expected)) >= 3, "random and expert segments should spread over the scale"
@@ -148,7 +148,7 @@ def test_rating_is_the_bin_of_the_replayed_discounted_return(
 
 
 def test_rating_bins_follow_the_queried_segments(oracle: Oracle, sim: MujocoSimulator, segments: list[Segment]) -> None:
-    gamma = oracle.calibration.gamma
+    gamma = oracle.world.calibration.gamma
     before = oracle.status()
     _ask(oracle, RatingQuery("follow-rating", TEST_ENV, segments=tuple(segments[:3])))
     _ask(oracle, ComparisonQuery("follow-comparison", TEST_ENV, pairs=((segments[3], segments[4]),)))
@@ -183,10 +183,10 @@ def test_a_segment_compared_with_itself_is_equal(oracle: Oracle, segments: list[
 def test_comparison_prefers_the_expert_over_random_behaviour(
     oracle: Oracle, sim: MujocoSimulator, segments: list[Segment], demonstrations: tuple[Segment, ...]
 ) -> None:
-    gamma = oracle.calibration.gamma
+    gamma = oracle.world.calibration.gamma
     pairs = tuple(zip(demonstrations, segments, strict=True))
-    oracle.clusters.flush()
-    scale = 0.1 * oracle.rating_bins().std
+    oracle.world.clusters.flush()
+    scale = 0.1 * oracle.window.bins().std
     forward = _ask(oracle, ComparisonQuery("expert-vs-random", TEST_ENV, pairs=pairs))
     backward = _ask(oracle, ComparisonQuery("random-vs-expert", TEST_ENV, pairs=tuple((b, a) for a, b in pairs)))
     assert isinstance(forward, ComparisonReply) and isinstance(backward, ComparisonReply)
@@ -234,7 +234,7 @@ def test_a_demonstration_is_at_most_horizon_steps(oracle: Oracle, segments: list
 def test_a_correction_is_returned_only_when_it_beats_the_original(
     oracle: Oracle, sim: MujocoSimulator, segments: list[Segment]
 ) -> None:
-    gamma = oracle.calibration.gamma
+    gamma = oracle.world.calibration.gamma
     reply = _ask(oracle, CorrectionQuery("correct-random", TEST_ENV, segments=tuple(segments)))
     assert isinstance(reply, CorrectionReply) and len(reply.corrections) == len(segments)
     found = 0
@@ -263,12 +263,12 @@ def test_correcting_the_experts_own_demonstration_finds_nothing_better(
 def test_a_correction_is_the_best_expert_behaviour_over_the_segments_own_length(
     oracle: Oracle, sim: MujocoSimulator
 ) -> None:
-    gamma = oracle.calibration.gamma
+    gamma = oracle.world.calibration.gamma
     candidates = random_segments(TEST_ENV, 30, 50, seed=0)
     long_one = next(s for s in candidates if len(s) == 50)
     starts = [s.start for s in candidates]
-    experts = range(len(oracle.info.expert_names))
-    rollouts = [oracle.pool.submit("expert_rollouts", e, starts, 50).result() for e in experts]
+    experts = range(len(oracle.world.info.expert_names))
+    rollouts = [oracle.world.pool.expert_rollouts(e, starts, 50).result() for e in experts]
     case = None
     for i, segment in enumerate(candidates):
         for length in range(5, len(segment) + 1, 5):
@@ -301,8 +301,8 @@ def test_a_correction_is_the_best_expert_behaviour_over_the_segments_own_length(
 def test_a_description_assigns_every_step_and_describes_every_assigned_cluster(
     oracle: Oracle, segments: list[Segment]
 ) -> None:
-    oracle.clusters.flush()
-    model = oracle.clusters.model
+    oracle.world.clusters.flush()
+    model = oracle.world.clusters.model
     asked = tuple(segments[:4])
     reply = _ask(oracle, DescriptionQuery("describe", TEST_ENV, segments=asked))
     assert isinstance(reply, DescriptionReply)
@@ -311,7 +311,7 @@ def test_a_description_assigns_every_step_and_describes_every_assigned_cluster(
         assert description is not None
         assert description.assignments.shape == (len(segment),)
         assert np.array_equal(
-            description.assignments, oracle.clusters.assign(segment.observations, segment.actions, model)
+            description.assignments, oracle.world.clusters.assign(segment.observations, segment.actions, model)
         )
         ids = [c.cluster_id for c in description.clusters]
         assert ids == sorted(set(description.assignments.tolist()))
@@ -319,7 +319,8 @@ def test_a_description_assigns_every_step_and_describes_every_assigned_cluster(
             assert cluster.reward == pytest.approx(mean_rewards[cluster.cluster_id])  # beta = 0
             assert cluster.size == model.counts[cluster.cluster_id]
             assert cluster.mean_observation.shape == (11,) and cluster.mean_action.shape == (3,)
-            np.testing.assert_allclose(cluster.mean_observation, model.mean_observation(cluster.cluster_id))
+            members = model.counts[cluster.cluster_id]
+            np.testing.assert_allclose(cluster.mean_observation, model.sums_obs[cluster.cluster_id] / members)
         assert description.reward == pytest.approx(np.mean(mean_rewards[description.assignments]))
 
 
@@ -327,8 +328,8 @@ def test_a_descriptive_preference_follows_the_region_rewards(
     oracle: Oracle, segments: list[Segment], demonstrations: tuple[Segment, ...]
 ) -> None:
     pairs = tuple(zip(demonstrations[:5], segments[:5], strict=True))
-    oracle.clusters.flush()
-    scale = float(oracle.clusters.model.mean_rewards().std())
+    oracle.world.clusters.flush()
+    scale = float(oracle.world.clusters.model.mean_rewards().std())
     reply = _ask(oracle, DescriptivePreferenceQuery("descpref", TEST_ENV, pairs=pairs))
     assert isinstance(reply, DescriptivePreferenceReply)
     for item in reply.preferences:
@@ -390,7 +391,7 @@ def _blas_threads() -> set[int]:
 def test_the_oracle_keeps_its_process_to_one_blas_thread_unless_told_not_to(tmp_path: Path) -> None:
     assert _blas_threads(), "numpy's BLAS is visible to threadpoolctl"
     with ThreadpoolController().limit(limits=2):  # afterwards, back to what the process had
-        Oracle.create(dataclasses.replace(oracle_config(tmp_path / "a", None), blas_threads=None), "blas-a").close()
+        Oracle.create(with_world(oracle_config(tmp_path / "a", None), blas_threads=None), "blas-a").close()
         assert _blas_threads() == {2}, "None leaves the process alone"
         Oracle.create(oracle_config(tmp_path / "b", None), "blas-b").close()
         assert _blas_threads() == {1}
@@ -404,8 +405,8 @@ def test_without_experts_only_demonstrations_and_corrections_are_refused(
 ) -> None:
     oracle = Oracle.create(oracle_config(tmp_path, expert_dir=None), "no-experts")
     try:
-        assert oracle.calibration.sources == ("random",)
-        assert oracle.calibration.gamma == oracle.config.default_gamma
+        assert oracle.world.calibration.sources == ("random",)
+        assert oracle.world.calibration.gamma == oracle.config.world.default_gamma
         for query in one_query_per_type(TEST_ENV, [segments[1], segments[2]], "no-experts"):
             if query.feedback_type in (FeedbackType.DEMONSTRATION, FeedbackType.CORRECTION):
                 error = _error(oracle, query)
@@ -497,7 +498,7 @@ def test_a_restarted_oracle_reuses_its_state_and_answers_as_before(
         again.close()
 
     # Restarted from the state saved mid-run: it answers exactly what the running oracle answered next.
-    copy = dataclasses.replace(config, state_dir=tmp_path / "copy")
+    copy = with_world(config, state_dir=tmp_path / "copy")
     restarted = _restart(copy, tmp_path / "copy" / TEST_ENV / "calibration.npz")
     try:
         resumed = restarted.status()
@@ -511,11 +512,11 @@ def test_changed_settings_rebuild_the_calibration(tiny_expert_dir: Path, tmp_pat
     Oracle.create(oracle_config(tmp_path, tiny_expert_dir), "oracle-rebuild").close()
     messages: list[str] = []
     config = oracle_config(tmp_path, tiny_expert_dir)
-    changed = dataclasses.replace(config, calibration_segments=10)
+    changed = with_world(config, calibration_segments=10)
     rebuilt = Oracle.create(changed, "oracle-rebuild", progress=messages.append)
     try:
         assert any("rebuilding" in m for m in messages), messages
-        assert len(rebuilt.calibration) == 10 * len(rebuilt.calibration.sources)
+        assert len(rebuilt.world.calibration) == 10 * len(rebuilt.world.calibration.sources)
         assert rebuilt.status()["rating_online_returns"] == 0
     finally:
         rebuilt.close()
@@ -549,7 +550,7 @@ def test_noisy_demonstrations_differ_but_keep_their_start(
         assert isinstance(reply, DemonstrationReply)
         for start, demo in zip(starts, reply.demonstrations, strict=True):
             assert demo is not None and demo.start.elapsed_steps == start.elapsed_steps
-            low, high = oracle.info.action_low, oracle.info.action_high
+            low, high = oracle.world.info.action_low, oracle.world.info.action_high
             assert low is not None and high is not None
             assert np.all(demo.actions >= low) and np.all(demo.actions <= high)
         sim = make_simulator(TEST_ENV)
@@ -562,3 +563,7 @@ def test_noisy_demonstrations_differ_but_keep_their_start(
             sim.close()
     finally:
         oracle.close()
+
+
+def test_every_feedback_type_has_a_handler() -> None:
+    assert set(HANDLERS) == set(FeedbackType)

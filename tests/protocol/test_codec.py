@@ -10,10 +10,10 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from protocol_testlib import MESSAGES, Make, assert_same, expect_decode_error, pack, to_wire
 
 import protocol as p
 from protocol.limits import MAX_ARRAY_DIMS, MAX_ARRAY_ELEMENTS, MAX_ITEMS, MAX_MESSAGE_BYTES, MAX_SEGMENT_STEPS
+from tests.support.messages import MESSAGES, Make, assert_same, expect_decode_error, pack, to_wire
 
 BAD = p.ErrorCode.BAD_REQUEST
 DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"

@@ -6,11 +6,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from protocol_testlib import Make
 
 import protocol as p
 from protocol.arrays import check_array
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS
+from tests.support.messages import Make
 
 
 def _refused(fragment: str) -> Any:

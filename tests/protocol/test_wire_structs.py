@@ -19,7 +19,7 @@ import protocol as p
 from protocol import wire_structs
 from protocol.arrays import WIRE_DTYPES
 from protocol.codec import _checked_decode
-from tests.protocol.protocol_testlib import MESSAGES, assert_same, pack, to_wire
+from tests.support.messages import MESSAGES, assert_same, pack, to_wire
 
 pytestmark = pytest.mark.skipif(not wire_structs.USABLE, reason="the fast path needs a little-endian host")
 

@@ -1,0 +1,292 @@
+"""One learner run: the agent, its environments, the reward trainer, the dispatcher and the log.
+
+The agent's PPO settings are the environment's expert recipe (``experts/data``), the same
+for the learned and the true reward, so the two are compared at equal settings. Observations
+are normalised for the policy only; the reward models see raw observations.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
+
+from common import settings
+from experts.loading import ALGORITHMS, load_vec_normalize, save_vec_normalize
+from experts.recipes import load_recipes
+from learner_client.agent.callback import FeedbackCallback
+from learner_client.agent.envs import LearnedRewardVecEnv, RecordingEnv
+from learner_client.config import LearnerConfig, RewardSource
+from learner_client.feedback.process import FeedbackSide
+from learner_client.messages import EncoderSpec, load_model_message, save_model_message
+from learner_client.reward.joint import JointReward
+from learner_client.segments import RecordedSegment
+
+log = logging.getLogger(__name__)
+
+REWARD_MODELS_FILE = "reward_models.npz"
+
+
+@dataclass
+class RunSummary:
+    """What a run did, as printed and written to ``summary.json``."""
+
+    env_id: str
+    algorithm: str
+    reward: str
+    timesteps: int
+    wall_s: float
+    steps_per_s: float
+    final_return: float | None
+    """Mean true return of the last 20 finished episodes."""
+    feedback: dict[str, int] = field(default_factory=dict)
+    """Labelled items per type."""
+    unlabelled: dict[str, int] = field(default_factory=dict)
+    asked_items: int = 0
+    failed_queries: int = 0
+    reward_correlation: dict[str, float] = field(default_factory=dict)
+    reward_quality: dict[str, float] = field(default_factory=dict)
+    """Each type's agreement with the feedback it did not train on, at the end (the gates' source)."""
+    latency_p50_ms: float | None = None
+    overhead_s: float = 0.0
+    """Agent-thread time spent scoring steps with the learned reward."""
+    wait_s: float = 0.0
+    """Agent-thread time blocked on the feedback side (waking the planner, the model swap lock)."""
+    reward_versions: int = 0
+
+    def describe(self) -> str:
+        lines = [
+            f"{self.env_id} {self.algorithm.upper()} on the {self.reward} reward: {self.timesteps:,} steps in "
+            f"{self.wall_s:.0f} s ({self.steps_per_s:,.0f} steps/s), final true return "
+            + (f"{self.final_return:.1f}" if self.final_return is not None else "n/a (no finished episode)"),
+        ]
+        if self.reward == RewardSource.LEARNED:
+            per_type = ", ".join(f"{t} {n}" for t, n in self.feedback.items())
+            lines.append(
+                f"  training items: {per_type} (a description gives one per cluster; {self.asked_items} feedback "
+                f"items asked, {self.failed_queries} queries failed)"
+            )
+            corr = self.reward_correlation
+            if corr:
+                lines.append(
+                    f"  learned vs true reward on held-out segments: r = {corr.get('step', 0):.2f} per step, "
+                    f"{corr.get('segment', 0):.2f} per segment"
+                    + ("  <- does NOT rank the agent's behaviour like the true reward" if corr.get("segment", 0) <= 0
+                       else "")
+                )  # fmt: skip
+                if self._per_type():
+                    lines.append(f"  per type, held-out r per step (validation quality): {self._per_type()}")
+            latency = f"{self.latency_p50_ms:.1f} ms" if self.latency_p50_ms is not None else "n/a"
+            lines.append(
+                f"  answer latency p50 {latency}; agent waited {self.wait_s:.3f} s; "
+                f"reward scoring {self.overhead_s:.1f} s; {self.reward_versions} reward models published"
+            )
+        return "\n".join(lines)
+
+    def _per_type(self) -> str:
+        corr, quality = self.reward_correlation, self.reward_quality
+        return ", ".join(
+            f"{t} {corr[t]:.2f}" + (f" ({quality[t]:.2f})" if t in quality else "") for t in self.feedback if t in corr
+        )
+
+
+def make_vec_env(config: LearnerConfig, sink: Callable[[RecordedSegment], None]) -> VecEnv:
+    def make(i: int) -> gym.Env[Any, Any]:
+        env = RecordingEnv(config.env_id, config.segment_length, sink, seed=config.seed * 1000 + i)
+        return Monitor(env)
+
+    return DummyVecEnv([lambda i=i: make(i) for i in range(config.n_envs)])  # type: ignore[misc]
+
+
+def _algorithm_kwargs(config: LearnerConfig) -> dict[str, Any]:
+    recipe = load_recipes().get(config.env_id)
+    if config.algorithm == "ppo" and recipe is not None and recipe.algorithm == "ppo":
+        return {"gamma": recipe.gamma, "policy_kwargs": recipe.sb3_policy_kwargs(), **recipe.algorithm_kwargs}
+    return {}
+
+
+class _Checkpoint(BaseCallback):
+    """Saves the agent, its normalisation and the reward models it scores with every ``every``
+    steps (a crashed run resumes there, scoring with the same models until new ones arrive)."""
+
+    def __init__(self, run_dir: Path, every: int, env: VecEnv) -> None:
+        super().__init__()
+        self.run_dir, self.every, self.env, self._last = run_dir, every, env, 0
+        self.side: FeedbackSide | None = None
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self._last >= self.every:
+            self._last = self.num_timesteps
+            self.save()
+        return True
+
+    def save(self) -> None:
+        self.model.save(self.run_dir / "agent.zip")
+        save_vec_normalize(self.env, self.run_dir / "normalization.npz")
+        if self.side is not None and self.side.last_model is not None:
+            save_model_message(self.side.last_model, self.run_dir / REWARD_MODELS_FILE)
+
+
+def run_learner(config: LearnerConfig) -> RunSummary:
+    """Train the agent for ``config.total_timesteps`` (resuming the run directory if it has a
+    checkpoint), and return (and write) its summary."""
+    torch.set_num_threads(1)
+    run_dir = config.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
+    (run_dir / "config.toml").write_text(settings.to_toml(config))  # learner-client --config reads it back
+    learned = config.reward is RewardSource.LEARNED
+    joint_reward = JointReward(config.combination, config.reward_shift, config.gate_by_validation)
+    side: FeedbackSide | None = None
+    sink = _Sink()
+    base_env = make_vec_env(config, sink)
+    spec = _encoder_spec(base_env)
+    reward_env = LearnedRewardVecEnv(base_env, joint_reward) if learned else None
+    inner: VecEnv = reward_env if reward_env is not None else base_env
+    kwargs = _algorithm_kwargs(config)
+    env: VecEnv = (
+        VecNormalize(inner, norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
+        if config.algorithm == "ppo"
+        else inner
+    )
+    algorithm = ALGORITHMS[config.algorithm]
+    checkpoint = run_dir / "agent.zip"
+    if checkpoint.is_file():
+        model = algorithm.load(checkpoint, env=env, device="cpu")
+        load_vec_normalize(env, run_dir / "normalization.npz")
+        print(f"resuming {run_dir} at {model.num_timesteps:,} steps")
+    else:
+        model = algorithm("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **kwargs)
+    _keep_earlier_progress(run_dir / "logs")
+    model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"]))
+    saver = _Checkpoint(run_dir, config.checkpoint_every, env)
+    stopper = _StopOnSigterm()
+    callbacks: list[BaseCallback] = [saver, stopper]
+    feedback: FeedbackCallback | None = None
+    remaining = config.total_timesteps - model.num_timesteps
+    try:
+        if learned:
+            side = FeedbackSide(config, spec, joint_reward)
+            saver.side = side
+            if checkpoint.is_file() and (run_dir / REWARD_MODELS_FILE).is_file():
+                side.publish(load_model_message(run_dir / REWARD_MODELS_FILE))
+            side.start()
+            sink.target = side.add_segment
+            feedback = FeedbackCallback(side, joint_reward, reward_env)
+            callbacks.append(feedback)
+        started = time.perf_counter()  # after the feedback process's start-up: steps/s is the agent's
+        if remaining > 0:
+            with stopper.installed():
+                model.learn(
+                    remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
+                    progress_bar=config.progress_bar,
+                )  # fmt: skip
+        remaining = int(model.num_timesteps) - (config.total_timesteps - remaining)  # steps taken (fewer if stopped)
+        wall_s = time.perf_counter() - started
+        saver.model = model
+        saver.save()
+        if side is not None:
+            side.stop()
+        return _summarise(config, model, wall_s, remaining, feedback)
+    finally:
+        if side is not None:
+            side.stop()
+        env.close()
+
+
+def _keep_earlier_progress(log_dir: Path) -> None:
+    """SB3's CSV logger truncates ``progress.csv``: a resumed run first renames the earlier one to
+    ``progress.<k>.csv`` (``plots.read_progress`` reads them all, in order)."""
+    current = log_dir / "progress.csv"
+    if current.is_file() and current.stat().st_size > 0:
+        k = 1
+        while (log_dir / f"progress.{k}.csv").exists():
+            k += 1
+        current.rename(log_dir / f"progress.{k}.csv")
+
+
+class _StopOnSigterm(BaseCallback):
+    """SIGTERM ends training at the next step; the run is then checkpointed and summarised as
+    usual, so the same command resumes it (a benchmark driver stopping its cells relies on this)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.requested = threading.Event()
+
+    def _on_step(self) -> bool:
+        return not self.requested.is_set()
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+            yield
+            return
+        previous = signal.signal(signal.SIGTERM, lambda *_: self.requested.set())
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class _Sink:
+    """Where the recording envs send segments: the feedback process once it runs, else nowhere
+    (the true-reward baseline records nothing it would use)."""
+
+    def __init__(self) -> None:
+        self.target: Callable[[RecordedSegment], None] | None = None
+
+    def __call__(self, recorded: RecordedSegment) -> None:
+        if self.target is not None:
+            self.target(recorded)
+
+
+def _encoder_spec(venv: VecEnv) -> EncoderSpec:
+    action_space = venv.action_space
+    discrete = int(action_space.n) if isinstance(action_space, gym.spaces.Discrete) else None
+    action_dim = 1 if discrete is not None else int(np.prod(action_space.shape))  # type: ignore[arg-type]
+    return EncoderSpec(tuple(venv.observation_space.shape or ()), action_dim, discrete)
+
+
+def _summarise(
+    config: LearnerConfig, model: BaseAlgorithm, wall_s: float, steps: int, feedback: FeedbackCallback | None
+) -> RunSummary:
+    episodes = [info["r"] for info in list(model.ep_info_buffer or [])[-20:]]
+    summary = RunSummary(
+        env_id=config.env_id,
+        algorithm=config.algorithm,
+        reward=config.reward.value,
+        timesteps=int(model.num_timesteps),
+        wall_s=wall_s,
+        steps_per_s=steps / wall_s if wall_s > 0 else 0.0,
+        final_return=float(np.mean(episodes)) if episodes else None,
+    )
+    if feedback is not None:
+        stats = feedback.side.stats
+        summary.feedback = dict(stats.counts)
+        summary.unlabelled = dict(stats.unlabelled)
+        summary.asked_items = stats.asked_items
+        summary.failed_queries = stats.failed_queries
+        summary.reward_correlation = dict(stats.correlation)
+        summary.reward_quality = dict(stats.quality)
+        summary.latency_p50_ms = stats.latency_p50_ms
+        summary.overhead_s = feedback.reward_env.reward_seconds if feedback.reward_env is not None else 0.0
+        summary.wait_s = feedback.wait_s()
+        summary.reward_versions = feedback.side.models_received
+    (config.run_dir / "summary.json").write_text(json.dumps(asdict(summary), indent=2))
+    return summary

@@ -1,0 +1,157 @@
+"""Choosing and sending queries in a thread of its own, so the agent's steps never pay for it.
+
+The training callback only tells the planner how many items the schedule wants by now
+(``request``); the planner picks the type and the segments (which scores candidates with the
+reward models) and hands the query to the dispatcher.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from common.threads import lower_priority
+from learner_client.config import FeedbackSchedule
+from learner_client.feedback.dispatcher import QueryDispatcher
+from learner_client.feedback.selection import (
+    PredictionCache,
+    SegmentChoice,
+    TypeChooser,
+    build_query,
+    select_items,
+    type_uncertainties,
+)
+from learner_client.reward.joint import JointReward
+from learner_client.segments import SegmentPool
+from protocol import FeedbackType
+from protocol.kinds import KINDS
+
+log = logging.getLogger(__name__)
+
+
+class QueryPlanner:
+    """Keeps the asked items on schedule, within ``max_in_flight`` unanswered queries.
+
+    Args:
+        env_id: the environment queries are about.
+        pool: recorded segments.
+        schedule: items to have asked by each step.
+        chooser: picks the feedback type.
+        segment_choice: picks the segments.
+        items_per_query: items in one query.
+        max_in_flight: queries sent and unanswered, at most.
+        dispatcher: sends queries.
+        joint_reward: the published reward models (for uncertainty and disagreement).
+        already_asked: items asked (and not failed) before this process started (a resumed run).
+        seed: for the segment choice.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        pool: SegmentPool,
+        schedule: FeedbackSchedule,
+        chooser: TypeChooser,
+        segment_choice: SegmentChoice,
+        items_per_query: int,
+        max_in_flight: int,
+        dispatcher: QueryDispatcher,
+        joint_reward: JointReward,
+        already_asked: int = 0,
+        seed: int = 0,
+    ) -> None:
+        self.env_id, self.pool, self.schedule, self.chooser = env_id, pool, schedule, chooser
+        self.segment_choice, self.items_per_query, self.max_in_flight = segment_choice, items_per_query, max_in_flight
+        self.dispatcher, self.joint_reward = dispatcher, joint_reward
+        self.asked_per_type: dict[FeedbackType, int] = dict.fromkeys(chooser.types, 0)
+        self.planning_s = 0.0
+        self._asked = already_asked
+        self._step = 0
+        self._rng = np.random.default_rng(seed)
+        self._cache = PredictionCache()
+        self._asked_segments: set[int] = set()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="query-planner", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=30)
+
+    def request(self, step: int) -> None:
+        """The agent has taken ``step`` steps (cheap: called from the training loop)."""
+        self._step = step
+        self._wake.set()
+
+    def asked_items(self) -> int:
+        """Items asked and not failed (failed queries give their budget back)."""
+        return self._asked - self.dispatcher.stats.failed_items
+
+    def _run(self) -> None:
+        lower_priority()
+        while not self._stop.is_set():
+            self._wake.wait(timeout=1.0)  # also wakes to refill after answers free in-flight slots
+            self._wake.clear()
+            if self._stop.is_set():
+                return
+            try:
+                started = time.perf_counter()
+                self.plan(self._step)
+                self.planning_s += time.perf_counter() - started
+            except Exception:  # a failed choice must not end the asking for the rest of the run
+                log.exception("query planning failed")
+
+    def _gates(self) -> dict[FeedbackType, float] | None:
+        """Each trained type's validation gate in the published snapshot (None: ungated)."""
+        snapshot = self.joint_reward.snapshot
+        gates = self.joint_reward.gates_of(snapshot)
+        if snapshot is None or gates is None:
+            return None
+        return dict(zip(snapshot.trained, gates.tolist(), strict=True))
+
+    def plan(self, step: int) -> int:
+        """Send queries until the schedule's target for ``step`` is met (or the pool, the
+        in-flight limit or the answerers stop it); return how many were sent.
+
+        Segments already asked about are not asked again. A type no live answerer serves is not
+        chosen. Under the uncertainty choice, a type never asked goes first; one asked but still
+        without a model (answers in flight, or none labelled, e.g. corrections that found nothing
+        better) comes last, so it cannot take the whole budget.
+        """
+        target = self.schedule.target(step)
+        available = self.dispatcher.served_types()
+        sent = 0
+        while self.asked_items() < target and self.dispatcher.pending() < self.max_in_flight:
+            candidates = [c for c in self.pool.snapshot() if c.sequence not in self._asked_segments]
+            shortfall = target - self.asked_items()
+            uncertainties = type_uncertainties(self.joint_reward, candidates[-64:], self.chooser.types, self._cache)
+            for asked_type, asked in self.asked_per_type.items():
+                if asked and not np.isfinite(uncertainties.get(asked_type, np.inf)):
+                    uncertainties[asked_type] = 0.0
+            feedback_type = self.chooser.choose(uncertainties, available, self._gates())
+            if feedback_type is None:
+                break  # no live answerer serves any of our types (yet)
+            n = min(self.items_per_query, shortfall)
+            per_item = KINDS[feedback_type].segments_per_item
+            if len(candidates) < n * per_item:
+                break  # wait for fresh behaviour rather than ask about the same segments again
+            items = select_items(
+                feedback_type, candidates, n, self.segment_choice, self.joint_reward, self._rng, cache=self._cache
+            )
+            if not items:
+                break
+            query = build_query(uuid.uuid4().hex[:16], self.env_id, feedback_type, items)
+            self.dispatcher.submit(query, len(items))
+            self._asked_segments.update(s.sequence for item in items for s in item)
+            self._asked += len(items)
+            self.asked_per_type[feedback_type] += len(items)
+            sent += 1
+        return sent

@@ -1,0 +1,253 @@
+"""What to ask next: which feedback type, and about which segments.
+
+Types: random, round robin, a fixed mix, or uncertainty-driven. The uncertainty of a type is the
+spread of its own masks' predictions on candidate behaviour, in units of that type's own running
+std, so ratings (MSE onto [-1, 1]) and preferences (Bradley-Terry utilities) are compared on one
+scale (the authors compared raw uncertainties across types). A type with no model yet is asked
+first. An optional cost per type divides its score (a demonstration costs a person more than a
+rating).
+
+Segments: random, or ensemble disagreement within the chosen type's model (spread of the predicted
+segment return for single-segment types, of the preference probability for pairs), among a random
+candidate subset ``oversample`` times larger than needed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Mapping, Sequence
+
+import numpy as np
+
+from learner_client.config import SegmentChoice, TypeChoice
+from learner_client.reward.joint import JointReward, RewardSnapshot
+from learner_client.segments import RecordedSegment
+from protocol import (
+    ComparisonQuery,
+    CorrectionQuery,
+    DemonstrationQuery,
+    DescriptionQuery,
+    DescriptivePreferenceQuery,
+    FeedbackType,
+    Query,
+    RatingQuery,
+)
+from protocol.kinds import KINDS
+
+GATE_FLOOR = 0.05
+"""Least weight of a type's uncertainty in the choice: a type whose model does not validate yet
+(too few items, say) is still asked once the others are well known."""
+
+
+class PredictionCache:
+    """Per segment and reward-model version: each trained type's predicted return under every mask
+    ``(T, M)`` and the mean over its steps of the spread across masks ``(T,)``. Each segment is
+    scored once per model version however often it is a candidate (selection runs in the feedback
+    process's planner thread, between training rounds' publications: it must stay cheap)."""
+
+    def __init__(self) -> None:
+        self._version = -1
+        self._entries: dict[int, tuple[RecordedSegment, np.ndarray, np.ndarray]] = {}  # keeps ids unique
+
+    def get(
+        self, joint_reward: JointReward, segments: Sequence[RecordedSegment]
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(T, M, N)`` returns and ``(T, N)`` spreads of ``segments``, or None before any model."""
+        snapshot = joint_reward.snapshot
+        if snapshot is None or not segments:
+            return None
+        if snapshot.version != self._version:
+            self._version, self._entries = snapshot.version, {}
+        missing = [s for s in segments if id(s) not in self._entries]
+        if missing:
+            observations = np.concatenate([s.segment.observations for s in missing])
+            actions = np.concatenate([s.segment.actions for s in missing])
+            rewards = snapshot.predict(observations, actions)  # (T, M, total)
+            starts = np.cumsum([0, *(len(s.segment) for s in missing)])[:-1]
+            returns = np.add.reduceat(rewards, starts, axis=2)
+            spread = np.add.reduceat(rewards.std(axis=1), starts, axis=1) / np.diff([*starts, rewards.shape[2]])
+            for i, s in enumerate(missing):
+                self._entries[id(s)] = (s, returns[:, :, i], spread[:, i])
+        entries = [self._entries[id(s)] for s in segments]
+        return np.stack([e[1] for e in entries], axis=-1), np.stack([e[2] for e in entries], axis=-1)
+
+
+def type_uncertainties(
+    joint_reward: JointReward,
+    candidates: Sequence[RecordedSegment],
+    types: Sequence[FeedbackType],
+    cache: PredictionCache | None = None,
+) -> dict[FeedbackType, float]:
+    """Each type's mean spread over its masks on the candidates' pairs, in units of the type's
+    running std (inf: no model yet)."""
+    result = dict.fromkeys(types, float("inf"))
+    scored = _score_with_one_model(joint_reward, candidates, cache or PredictionCache())
+    if scored is None:
+        return result
+    snapshot, scale, (_, spread) = scored
+    for row, feedback_type in enumerate(snapshot.trained):
+        if feedback_type in result:
+            result[feedback_type] = float(spread[row].mean() / scale[row])
+    return result
+
+
+def _score_with_one_model(
+    joint_reward: JointReward, segments: Sequence[RecordedSegment], cache: PredictionCache, tries: int = 3
+) -> tuple[RewardSnapshot, np.ndarray, tuple[np.ndarray, np.ndarray]] | None:
+    """The current snapshot, its types' running std and ``cache.get``'s predictions, all of one model
+    (None before any model). The trainer thread may publish another model meanwhile, with other types
+    in other rows: then everything is read again."""
+    for _ in range(tries):
+        snapshot, scale = joint_reward.snapshot, joint_reward.scale()
+        predictions = cache.get(joint_reward, segments)
+        if joint_reward.snapshot is snapshot:
+            if snapshot is None or scale is None or predictions is None:
+                return None
+            return snapshot, scale, predictions
+    return None  # a new model at every try: the next planning round will see a settled one
+
+
+class TypeChooser:
+    """Picks the next feedback type among ``types``.
+
+    Args:
+        types: the types this run asks for.
+        strategy: how to pick.
+        mix: weights per type for ``mix`` (missing types weigh 0).
+        costs: cost per type for ``uncertainty`` (default 1).
+        seed: for the random choices.
+
+    Raises:
+        ValueError: no types or a repeated one, a cost that is not positive and finite, or (``mix``)
+            weights that are negative, not finite, all zero or for types not in ``types``.
+    """
+
+    def __init__(
+        self,
+        types: Sequence[FeedbackType],
+        strategy: TypeChoice,
+        mix: Mapping[FeedbackType, float] | None = None,
+        costs: Mapping[FeedbackType, float] | None = None,
+        seed: int = 0,
+    ) -> None:
+        if not types:
+            raise ValueError("at least one feedback type is needed")
+        self.types, self.strategy = tuple(FeedbackType(t) for t in types), TypeChoice(strategy)
+        if len(set(self.types)) != len(self.types):
+            raise ValueError(f"each feedback type once, got {[t.value for t in self.types]}")
+        self.costs = {t: float((costs or {}).get(t, 1.0)) for t in self.types}
+        if not all(np.isfinite(c) and c > 0 for c in self.costs.values()):  # NaN passes "c <= 0" unnoticed
+            raise ValueError(f"type costs must be positive and finite, got {self.costs}")
+        weights = np.array([float((mix or {}).get(t, 0.0 if mix else 1.0)) for t in self.types])
+        if self.strategy is TypeChoice.MIX:
+            if mix and not set(mix) <= set(self.types):  # the weight of a type never asked would vanish silently
+                raise ValueError(f"the mix weighs types this run does not ask for: {sorted(set(mix) - set(types))}")
+            if not (np.isfinite(weights).all() and (weights >= 0).all() and weights.sum() > 0):
+                raise ValueError(f"a mix needs finite, non-negative weights, not all zero, got {weights.tolist()}")
+        self.weights = weights / weights.sum() if weights.sum() > 0 else np.full(len(self.types), 1 / len(self.types))
+        self._rng = np.random.default_rng(seed)
+        self._turn = 0
+
+    def choose(
+        self,
+        uncertainties: Mapping[FeedbackType, float] | None = None,
+        available: Collection[FeedbackType] | None = None,
+        gates: Mapping[FeedbackType, float] | None = None,
+    ) -> FeedbackType | None:
+        """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy), among
+        the ``available`` ones (those a live answerer serves; default all); None if none is.
+
+        Under ``uncertainty``, each type's uncertainty is multiplied by its gate (``gates``, its
+        validation quality, at least ``GATE_FLOOR``): the most uncertain of the types whose models
+        explain the feedback. Without it, a type whose masks disagree most while its model orders
+        the feedback no better than chance takes the budget (HalfCheetah: descriptive preferences got
+        258 of 346 items at 100k steps, demonstrations, the best validated type, 8).
+        """
+        types = self.types if available is None else tuple(t for t in self.types if t in available)
+        if not types:
+            return None
+        if self.strategy is TypeChoice.ROUND_ROBIN:
+            chosen = types[self._turn % len(types)]
+            self._turn += 1
+            return chosen
+        if self.strategy is TypeChoice.RANDOM:
+            return types[int(self._rng.integers(len(types)))]
+        if self.strategy is TypeChoice.MIX:
+            weights = np.array([self.weights[self.types.index(t)] for t in types])
+            if weights.sum() <= 0:
+                return None
+            return types[int(self._rng.choice(len(types), p=weights / weights.sum()))]
+        if uncertainties is None:
+            raise ValueError("the uncertainty strategy needs the types' uncertainties")
+        untrained = [t for t in types if not np.isfinite(uncertainties.get(t, float("inf")))]
+        if untrained:  # a type with no model yet: ask it first, in turn
+            chosen = untrained[self._turn % len(untrained)]
+            self._turn += 1
+            return chosen
+
+        def score(t: FeedbackType) -> float:
+            gate = 1.0 if gates is None else max(float(gates.get(t, 1.0)), GATE_FLOOR)
+            return uncertainties[t] * gate / self.costs[t]
+
+        return max(types, key=score)
+
+
+def select_items(
+    feedback_type: FeedbackType,
+    candidates: Sequence[RecordedSegment],
+    n: int,
+    strategy: SegmentChoice,
+    joint_reward: JointReward,
+    rng: np.random.Generator,
+    oversample: int = 10,
+    cache: PredictionCache | None = None,
+) -> list[tuple[RecordedSegment, ...]]:
+    """``n`` items for a query of ``feedback_type``: single segments or pairs (fewer if the pool is
+    short). Disagreement falls back to random while the type has no model."""
+    # Plain strings equal the enum members but are not them: the "is" tests below would misroute them.
+    feedback_type, strategy = FeedbackType(feedback_type), SegmentChoice(strategy)
+    per_item = KINDS[feedback_type].segments_per_item
+    if len(candidates) < per_item:
+        return []
+    pool_size = min(len(candidates), n * per_item * (oversample if strategy is SegmentChoice.DISAGREEMENT else 1))
+    picked = [candidates[i] for i in rng.choice(len(candidates), size=pool_size, replace=False)]
+    if per_item == 1:
+        items: list[tuple[RecordedSegment, ...]] = [(s,) for s in picked]
+    else:
+        order = rng.permutation(len(picked))
+        items = [(picked[a], picked[b]) for a, b in zip(order[0::2], order[1::2], strict=False)]
+    if strategy is SegmentChoice.RANDOM or len(items) <= n:
+        return items[:n]
+    scored = _score_with_one_model(joint_reward, picked, cache or PredictionCache())
+    if scored is None or feedback_type not in scored[0].trained:
+        return items[:n]
+    snapshot, _, (all_returns, _) = scored
+    returns = all_returns[snapshot.trained.index(feedback_type)]  # (M, N)
+    index = {id(s): i for i, s in enumerate(picked)}
+    if per_item == 1:
+        scores = np.array([returns[:, index[id(s)]].std() for (s,) in items])
+    else:
+        first = np.array([index[id(a)] for a, _ in items])
+        second = np.array([index[id(b)] for _, b in items])
+        # the logistic function as tanh: 1 / (1 + exp(-x)) overflows (and warns) once returns differ by ~710
+        probability = 0.5 + 0.5 * np.tanh(0.5 * (returns[:, first] - returns[:, second]))
+        scores = probability.std(axis=0)
+    return [items[i] for i in np.argsort(-scores)[:n]]
+
+
+def build_query(
+    query_id: str, env_id: str, feedback_type: FeedbackType, items: Sequence[tuple[RecordedSegment, ...]]
+) -> Query:
+    """The protocol query of ``feedback_type`` about ``items``."""
+    feedback_type = FeedbackType(feedback_type)  # "rating" is not FeedbackType.RATING
+    if feedback_type is FeedbackType.RATING:
+        return RatingQuery(query_id, env_id, segments=tuple(s.segment for (s,) in items))
+    if feedback_type is FeedbackType.COMPARISON:
+        return ComparisonQuery(query_id, env_id, pairs=tuple((a.segment, b.segment) for a, b in items))
+    if feedback_type is FeedbackType.DEMONSTRATION:
+        horizon = max(len(s.segment) for (s,) in items)
+        return DemonstrationQuery(query_id, env_id, starts=tuple(s.segment.start for (s,) in items), horizon=horizon)
+    if feedback_type is FeedbackType.CORRECTION:
+        return CorrectionQuery(query_id, env_id, segments=tuple(s.segment for (s,) in items))
+    if feedback_type is FeedbackType.DESCRIPTION:
+        return DescriptionQuery(query_id, env_id, segments=tuple(s.segment for (s,) in items))
+    return DescriptivePreferenceQuery(query_id, env_id, pairs=tuple((a.segment, b.segment) for a, b in items))

@@ -1,0 +1,380 @@
+"""An answerer as a Zenoh service: queryables per feedback type, feedback publication, status.
+
+The answerer is the simulated oracle (``oracle_server.oracle.Oracle``) or anything else with the
+same four members (``Answerer``), such as the labelling server's people.
+
+Zenoh runs the callbacks of one queryable one at a time, so the callback only admits the query
+(or answers ``overloaded`` when ``max_pending`` are queued) and hands it to a thread pool; the
+threads decode, ask the ``Oracle`` (whose simulation runs in worker processes), reply, and
+publish the ``FeedbackRecord``. Shutdown is ordered: stop taking queries, finish those in flight,
+close the session, stop the workers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import sys
+import threading
+import time
+from collections import Counter, OrderedDict, deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Protocol, cast
+
+import numpy as np
+import zenoh
+
+from network.zenoh_config import MSGPACK
+from protocol import (
+    DEFAULT_NAMESPACE,
+    QUERY_TYPES,
+    AnswererStatus,
+    DecodeError,
+    ErrorCode,
+    ErrorReply,
+    FeedbackRecord,
+    FeedbackType,
+    Keys,
+    ProtocolError,
+    Query,
+    Reply,
+    ValidationError,
+    decode,
+    encode,
+)
+from protocol.codec import peek_query_id
+from protocol.messages import check_id
+
+log = logging.getLogger(__name__)
+
+PUBLISHED_MEMORY = 4096
+"""Recent replies remembered so that one sent again is not published twice."""
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """How an answerer (the oracle, the labelling server) joins the Zenoh network."""
+
+    answerer_id: str
+    """This process's id: the last chunk of its keys and the ``answerer`` of its replies."""
+    namespace: str = DEFAULT_NAMESPACE
+    """Prefix of every key (separates deployments on one network)."""
+    mode: str = "peer"
+    """Zenoh mode: ``peer``, ``client`` (of a router) or ``router``."""
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Endpoints to listen on (loopback by default)."""
+    connect: tuple[str, ...] = ()
+    """Endpoints to connect to (e.g. a router)."""
+    max_pending: int = 64
+    """Queries queued or in progress before new ones are answered ``overloaded``."""
+    n_threads: int = 8
+    """Threads that answer queries (they wait on the worker processes, so more than the cores)."""
+    status_period_s: float = 30.0
+    """How often the rating window and clusters are persisted."""
+    switch_interval_s: float = 0.001
+    """The interpreter's thread switch interval while serving (``sys.setswitchinterval``; Python's
+    default is 0.005). A thread that needs the interpreter while another computes (a k-means
+    update, a publication) waits up to this long for it; 1 ms keeps that wait below a Zenoh round
+    trip."""
+
+
+class ServiceStats:
+    """Counts and latencies of answered queries, per feedback type (thread-safe)."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self._lock = threading.Lock()
+        self._latencies: dict[str, deque[float]] = {t.value: deque(maxlen=window) for t in FeedbackType}
+        self.replies: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+        self.records_published = 0
+        """Feedback records put on ``feedback/<type>``."""
+        self.records_unheard = 0
+        """Replies whose record was not built: nobody subscribed to their ``feedback/<type>``."""
+
+    def record(self, feedback_type: FeedbackType, latency_s: float, error: ErrorCode | None) -> None:
+        with self._lock:
+            if error is None:
+                self.replies[feedback_type.value] += 1
+                self._latencies[feedback_type.value].append(latency_s)
+            else:
+                self.errors[error.value] += 1
+
+    def summary(self) -> dict[str, Any]:
+        with self._lock:
+            latency = {
+                t: {"p50_ms": float(np.percentile(v, 50) * 1e3), "p99_ms": float(np.percentile(v, 99) * 1e3)}
+                for t, v in self._latencies.items()
+                if v
+            }
+            return {
+                "replies": dict(self.replies),
+                "errors": dict(self.errors),
+                "latency": latency,
+                "records_published": self.records_published,
+                "records_unheard": self.records_unheard,
+            }
+
+    def count_record(self, *, published: bool) -> None:
+        with self._lock:
+            if published:
+                self.records_published += 1
+            else:
+                self.records_unheard += 1
+
+
+class Answerer(Protocol):
+    """What the service needs of whoever answers: the simulated oracle, or people."""
+
+    @property
+    def env_id(self) -> str: ...
+
+    @property
+    def feedback_types(self) -> tuple[FeedbackType, ...]:
+        """The types it answers now (listed in the status)."""
+        ...
+
+    def answer(self, query: Query) -> Reply:
+        """Answer (this may block a pool thread for as long as the answer takes), or raise
+        ``AnswerError`` with the code of the error reply."""
+        ...
+
+    def status(self) -> dict[str, object]:
+        """Numbers and strings for the status key's ``details``."""
+        ...
+
+
+class AnswererService:
+    """Serves an ``Answerer`` on a Zenoh session.
+
+    Args:
+        answerer: answers the queries.
+        config: keys, queue bound and threads.
+    """
+
+    def __init__(self, answerer: Answerer, config: ServiceConfig) -> None:
+        self.answerer = answerer
+        self.config = config
+        self.keys = Keys(config.namespace)
+        self.env_id = answerer.env_id
+        self.stats = ServiceStats()
+        self.started_at = time.time()
+        self._threads = ThreadPoolExecutor(max_workers=config.n_threads, thread_name_prefix="answer")
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        self._entities: list[Any] = []
+        self._publishers: dict[FeedbackType, zenoh.Publisher] = {}
+        # Replies published lately: a query sent again (its asker lost the reply) gets the same
+        # reply again, which is not published twice.
+        self._published: OrderedDict[tuple[str, str, bytes], None] = OrderedDict()
+        self._published_lock = threading.Lock()
+
+    def start(self, session: zenoh.Session) -> None:
+        """Declare publishers, queryables, the status key and the liveliness token (last: once it is
+        visible, the answerer is ready). Sets the process's thread switch interval (see
+        ``ServiceConfig.switch_interval_s``)."""
+        sys.setswitchinterval(self.config.switch_interval_s)
+        aid = self.config.answerer_id
+        # Every type gets a queryable, so a type the answerer cannot serve (no experts, not asked of
+        # people) gets a clear error reply; the status lists only the types it serves.
+        for feedback_type in FeedbackType:
+            self._publishers[feedback_type] = session.declare_publisher(
+                self.keys.feedback(feedback_type), encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._entities.append(
+                session.declare_queryable(
+                    self.keys.query(self.env_id, feedback_type, aid),
+                    self._admitter(feedback_type),
+                    complete=True,
+                )
+            )
+        self._entities.append(
+            session.declare_queryable(self.keys.status(self.env_id, aid), self._on_status, complete=True)
+        )
+        self._entities.append(session.liveliness().declare_token(self.keys.alive(self.env_id, aid)))
+
+    def stop(self) -> None:
+        """Stop taking queries, then finish those in flight."""
+        for entity in reversed(self._entities):
+            entity.undeclare()
+        self._entities.clear()
+        self._threads.shutdown(wait=True)
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._publishers.clear()
+
+    # --- callbacks (Zenoh's threads: admit and hand over, nothing more) -------------------------
+
+    def _admitter(self, feedback_type: FeedbackType) -> Callable[[zenoh.Query], None]:
+        return lambda query: self._admit(feedback_type, query)
+
+    def _admit(self, feedback_type: FeedbackType, query: zenoh.Query) -> None:
+        received = time.perf_counter()
+        with self._pending_lock:
+            admitted = self._pending < self.config.max_pending
+            if admitted:
+                self._pending += 1
+        if not admitted:
+            message = f"queue full (limit {self.config.max_pending} pending queries); retry later or elsewhere"
+            self._reply_error(query, _peek_id(query), feedback_type, ErrorCode.OVERLOADED, message, received)
+            return
+        try:
+            self._threads.submit(self._serve, feedback_type, query, received)
+        except RuntimeError:  # the pool is shut down: we are stopping
+            self._release()
+            self._reply_error(
+                query, _peek_id(query), feedback_type, ErrorCode.OVERLOADED, "the oracle is shutting down", received
+            )
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        with query:
+            status = AnswererStatus(
+                answerer=self.config.answerer_id,
+                env_id=self.env_id,
+                feedback_types=self.answerer.feedback_types,
+                started_at=self.started_at,
+                details={**self.answerer.status(), **self.stats.summary(), "pending": self._pending},
+            )
+            query.reply(query.key_expr, encode(status), encoding=MSGPACK)
+
+    # --- answering (pool threads) ---------------------------------------------------------------
+
+    def _serve(self, feedback_type: FeedbackType, query: zenoh.Query, received: float) -> None:
+        query_id: str | None = None
+        released = False
+        started = time.perf_counter()
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            message = decode(payload)
+            query_id = getattr(message, "query_id", None)
+            expected = QUERY_TYPES[feedback_type]
+            if not isinstance(message, expected):
+                raise DecodeError(
+                    f"the {feedback_type.value} key takes {expected.__name__}, got {type(message).__name__}",
+                    code=ErrorCode.UNSUPPORTED_TYPE,
+                )
+            asked = cast(Query, message)
+            answer_started = time.perf_counter()
+            reply = self.answerer.answer(asked)
+            answered = time.perf_counter()
+            data = encode(reply)
+            encoded = time.perf_counter()
+            latency = encoded - received
+            self.stats.record(feedback_type, latency, None)
+            # Free the slot before the asker can see the reply, so its next query finds it free.
+            self._release()
+            released = True
+            self._send(
+                query,
+                data,
+                # Diagnostics for askers (docs/protocol.md § 1): where the server's time went.
+                answer_s=answered - answer_started,
+                queued_s=started - received,
+                decode_s=answer_started - started,
+                encode_s=encoded - answered,
+            )
+            # Nobody subscribed to feedback/<type>: Zenoh would drop the record, so don't build it
+            # (its encoding would compete with the reply's delivery for the cores).
+            listened = self._has_listeners(feedback_type)
+            if not listened:
+                self.stats.count_record(published=False)
+            publish = listened and self._first_publication(feedback_type, asked.query_id, data)
+        except ProtocolError as error:  # a DecodeError, or an AnswerError the answerer raised
+            self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
+            return
+        except Exception as error:  # any other failure is ours: log it, answer, keep serving
+            log.exception("internal error answering a %s query", feedback_type.value)
+            text = f"internal error ({type(error).__name__}: {error}); logged by the oracle"
+            self._fail(query, query_id, feedback_type, ErrorCode.INTERNAL, text, received, released)
+            return
+        if not publish:
+            return
+        record = FeedbackRecord(
+            env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
+        )
+        self._publish(feedback_type, record)
+
+    def _has_listeners(self, feedback_type: FeedbackType) -> bool:
+        publisher = self._publishers.get(feedback_type)
+        # The stubs say bool; zenoh 1.10 returns a MatchingStatus whose `matching` is the bool.
+        status: Any = publisher.matching_status if publisher is not None else None
+        return bool(getattr(status, "matching", status))
+
+    def _first_publication(self, feedback_type: FeedbackType, query_id: str, reply: bytes) -> bool:
+        key = (feedback_type.value, query_id, hashlib.sha1(reply).digest())
+        with self._published_lock:
+            if key in self._published:
+                return False
+            self._published[key] = None
+            while len(self._published) > PUBLISHED_MEMORY:
+                self._published.popitem(last=False)
+            return True
+
+    def _send(self, query: zenoh.Query, data: bytes, **timings: float) -> None:
+        """Send the final reply. An asker that gave up (a person took longer than its timeout) does
+        not lose the answer: it is published on ``feedback/<type>`` all the same."""
+        try:
+            attachment = ";".join(f"{name}={seconds:.9f}" for name, seconds in timings.items()).encode()
+            query.reply(query.key_expr, data, encoding=MSGPACK, attachment=attachment)
+        except Exception:  # a query past its timeout: the publication still carries the answer
+            log.warning("could not send a reply (the asker may have timed out); it is still published", exc_info=True)
+        finally:
+            query.drop()  # the final reply goes out now, not after the publication below
+
+    def _fail(
+        self,
+        query: zenoh.Query,
+        query_id: str | None,
+        feedback_type: FeedbackType,
+        code: ErrorCode,
+        message: str,
+        received: float,
+        released: bool,
+    ) -> None:
+        if not released:
+            self._release()
+        self._reply_error(query, query_id, feedback_type, code, message, received)
+
+    def _publish(self, feedback_type: FeedbackType, record: FeedbackRecord) -> None:
+        try:
+            self._publishers[feedback_type].put(encode(record))
+            self.stats.count_record(published=True)
+        except Exception:  # the reply went out; a record too large or a closing session must not kill the thread
+            log.exception("could not publish the %s record of %s", feedback_type.value, record.query.query_id)
+
+    def _reply_error(
+        self,
+        query: zenoh.Query,
+        query_id: str | None,
+        feedback_type: FeedbackType,
+        code: ErrorCode,
+        message: str,
+        received: float,
+    ) -> None:
+        """Send an error as the final reply of ``query``."""
+        error = ErrorReply(query_id=_valid_id(query_id), answerer=self.config.answerer_id, code=code, message=message)
+        self.stats.record(feedback_type, time.perf_counter() - received, code)
+        try:
+            query.reply(query.key_expr, encode(error), encoding=MSGPACK)
+        except Exception:  # the asker may be gone; nothing else to do
+            log.warning("could not send a %s error reply", code.value, exc_info=True)
+        finally:
+            query.drop()
+
+    def _release(self) -> None:
+        with self._pending_lock:
+            self._pending -= 1
+
+
+def _valid_id(query_id: str | None) -> str:
+    """The query id to put in an error reply: the asker's if it is a valid id, else ``unknown``."""
+    try:
+        return check_id("query_id", query_id)
+    except ValidationError:
+        return "unknown"
+
+
+def _peek_id(query: zenoh.Query) -> str | None:
+    """The query id of a payload that is not decoded (an overloaded server answers without parsing)."""
+    return peek_query_id(query.payload.to_bytes()) if query.payload is not None else None

@@ -1,0 +1,104 @@
+"""The command-line skeleton both servers share: answerer and network options, exit codes, and a
+main loop that stops in order on SIGTERM or Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import zenoh
+
+from network.answerer import ServiceConfig
+from protocol import DEFAULT_NAMESPACE, FeedbackType
+
+EXIT_OK = 0
+EXIT_BAD_ARGUMENTS = 2
+EXIT_STARTUP_FAILED = 3
+STOP_POLL_S = 0.2
+"""How often a server's main thread looks for a stop request (it also runs the signal handlers):
+a SIGTERM delivered to one of Zenoh's threads only runs its Python handler once the main thread
+wakes, so a long wait would delay the stop by as much."""
+
+log = logging.getLogger(__name__)
+
+
+def add_answerer_arguments(
+    parser: argparse.ArgumentParser, *, types_help: str, experts_help: str, default_expert_dir: Path | None
+) -> None:
+    """``--types``, ``--expert-dir`` and ``--no-experts``, as every answerer takes them."""
+    parser.add_argument("--types", default=",".join(t.value for t in FeedbackType), help=types_help)
+    parser.add_argument("--expert-dir", type=Path, default=default_expert_dir, help=experts_help)
+    parser.add_argument("--no-experts", action="store_true", help="load no experts")
+
+
+def add_network_arguments(parser: argparse.ArgumentParser, *, answerer: str, listen: str, pending_help: str) -> None:
+    """The Zenoh options of an answerer (``answerer``: the prefix of its random id)."""
+    network = parser.add_argument_group("network")
+    network.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="key prefix of this deployment")
+    network.add_argument("--answerer-id", default=None, help=f"this process's id (default: {answerer}-<random>)")
+    network.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh mode")
+    network.add_argument(
+        "--listen", action="append", default=None, help=f"endpoint to listen on (repeatable; default {listen})"
+    )
+    network.add_argument(
+        "--connect", action="append", default=[], help="endpoint to connect to (repeatable), e.g. a router's"
+    )
+    network.add_argument("--max-pending", type=int, default=ServiceConfig.max_pending, help=pending_help)
+
+
+def service_config_from_args(
+    args: argparse.Namespace, *, answerer: str, listen: str, n_threads: int | None = None
+) -> ServiceConfig:
+    """The ``ServiceConfig`` of ``add_network_arguments``'s options (``answerer``: the random id's prefix)."""
+    return ServiceConfig(
+        answerer_id=args.answerer_id or f"{answerer}-{uuid.uuid4().hex[:8]}",
+        namespace=args.namespace,
+        mode=args.mode,
+        listen=tuple(args.listen) if args.listen is not None else (listen,),
+        connect=tuple(args.connect),
+        max_pending=args.max_pending,
+        n_threads=ServiceConfig.n_threads if n_threads is None else n_threads,
+    )
+
+
+def parse_types(text: str) -> tuple[FeedbackType, ...]:
+    """``rating,comparison`` as feedback types (ValueError naming the known ones)."""
+    try:
+        types = tuple(FeedbackType(t.strip()) for t in text.split(",") if t.strip())
+    except ValueError as error:
+        raise ValueError(f"--types: {error}; known: {', '.join(t.value for t in FeedbackType)}") from None
+    if not types:
+        raise ValueError("--types: name at least one feedback type")
+    return types
+
+
+def configure_logging(level: str) -> None:
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def run_server(prog: str, serve: Callable[[threading.Event], None]) -> int:
+    """Run ``serve(stop)`` until SIGTERM or SIGINT sets ``stop``; the exit code of how it went.
+
+    ``serve`` raises ``ValueError`` for a bad setting (printed, exit 2) and ``OSError`` or a Zenoh
+    error when it cannot start (logged, exit 3).
+    """
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        # Never take a lock inside a signal handler: the interrupted main thread may hold the
+        # event's own lock (inside stop.wait), and set() would then deadlock. A thread sets it.
+        signal.signal(sig, lambda *_: threading.Thread(target=stop.set, daemon=True).start())
+    try:
+        serve(stop)
+    except ValueError as error:
+        print(f"{prog}: {error}", file=sys.stderr)
+        return EXIT_BAD_ARGUMENTS
+    except (OSError, zenoh.ZError) as error:
+        log.error("%s could not start: %s", prog, error)
+        return EXIT_STARTUP_FAILED
+    return EXIT_OK

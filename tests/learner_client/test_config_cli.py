@@ -1,0 +1,100 @@
+"""The learner's command line is generated from ``LearnerConfig``: defaults once, help for every
+option, ``--config FILE`` under the options, and the effective config.toml reads back the same."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from common import settings
+from learner_client.cli import config_from, parser
+from learner_client.config import LearnerConfig, RewardSource, TypeChoice
+from protocol import FeedbackType
+
+
+def test_no_options_give_the_dataclass_defaults() -> None:
+    assert config_from([]) == LearnerConfig()
+
+
+def test_every_option_has_help_with_its_default() -> None:
+    actions = [a for a in parser()._actions if a.option_strings and a.dest != "help"]
+    assert len(actions) == len(dataclasses.fields(LearnerConfig)) + 1  # every field, and --config
+    for action in actions:
+        assert action.help and len(action.help) > 12, action.option_strings
+    text = parser().format_help()
+    assert "--timesteps" in text and "(default: 100000)" in text and "(default: 128,128,128)" in text
+
+
+def test_options_parse_into_typed_fields() -> None:
+    config = config_from(["--env", "HalfCheetah-v5", "--timesteps", "300000", "--types", "comparison,rating",
+                          "--type-mix", "rating=2", "--connect", "tcp/a:1", "--connect", "tcp/b:2", "--no-gating",
+                          "--reward", "true", "--type-choice", "mix", "--reward-hidden", "64,64"])  # fmt: skip
+    assert config.env_id == "HalfCheetah-v5" and config.total_timesteps == 300_000
+    assert config.feedback_types == (FeedbackType.COMPARISON, FeedbackType.RATING)
+    assert config.type_mix == {FeedbackType.RATING: 2.0} and config.connect == ("tcp/a:1", "tcp/b:2")
+    assert config.gate_by_validation is False and config.reward is RewardSource.TRUE
+    assert config.type_choice is TypeChoice.MIX and config.reward_hidden == (64, 64)
+
+
+def test_bad_values_exit_2_naming_the_option(capsys: pytest.CaptureFixture[str]) -> None:
+    for argv in (["--types", "ranking"], ["--timesteps", "many"], ["--type-choice", "best"]):
+        with pytest.raises(SystemExit) as stopped:
+            config_from(argv)
+        assert stopped.value.code == 2
+        assert argv[0] in capsys.readouterr().err
+
+
+def test_a_config_file_sits_under_the_options(tmp_path: Path) -> None:
+    path = tmp_path / "run.toml"
+    path.write_text('env_id = "Hopper-v5"\nbudget = 300\nfeedback_types = ["rating", "description"]\n'
+                    'type_costs = {demonstration = 3}\nconnect = ["tcp/127.0.0.1:7447"]\n')  # fmt: skip
+    config = config_from(["--config", str(path), "--budget", "500"])
+    assert config.env_id == "Hopper-v5" and config.budget == 500
+    assert config.feedback_types == (FeedbackType.RATING, FeedbackType.DESCRIPTION)
+    assert config.type_costs == {FeedbackType.DEMONSTRATION: 3.0} and config.connect == ("tcp/127.0.0.1:7447",)
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [('budgett = 3\n', "unknown setting budgett"), ('budget = "lots"\n', "budget"), ("budget = \n", "run.toml")],
+)
+def test_a_bad_config_file_exits_2_naming_the_file_and_key(
+    tmp_path: Path, text: str, fragment: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "run.toml"
+    path.write_text(text)
+    with pytest.raises(SystemExit) as stopped:
+        config_from(["--config", str(path)])
+    assert stopped.value.code == 2 and fragment in capsys.readouterr().err
+
+
+def test_the_effective_config_reads_back_to_the_same_config(tmp_path: Path) -> None:
+    config = config_from(["--env", "Swimmer-v5", "--types", "comparison", "--type-mix", "comparison=1.5",
+                          "--listen", "tcp/127.0.0.1:9", "--reward-shift", "0", "--no-progress"])  # fmt: skip
+    path = tmp_path / "config.toml"
+    path.write_text(settings.to_toml(config))
+    assert config_from(["--config", str(path)]) == config
+
+
+def test_the_oracles_effective_config_reads_back_to_the_same_config(tmp_path: Path) -> None:
+    from oracle_server.cli import configs_from_args
+
+    config, _, _ = configs_from_args(["--env", "Hopper-v5", "--no-experts", "--beta", "0.5", "--rationality", "2",
+                                      "--types", "rating,comparison", "--clusters", "50"])  # fmt: skip
+    assert config.world.expert_dir is None and config.teacher.rationality == 2.0 and config.world.n_clusters == 50
+    path = tmp_path / "oracle.toml"
+    path.write_text(settings.to_toml(config))
+    again, _, _ = configs_from_args(["--config", str(path)])
+    assert again == config
+    over, _, _ = configs_from_args(["--config", str(path), "--beta", "0", "--expert-dir", str(tmp_path)])
+    assert over.teacher.beta == 0.0 and over.world.expert_dir == tmp_path and over.world.n_clusters == 50
+
+
+def test_the_labelling_server_has_its_own_world_defaults() -> None:
+    from labelling_server.cli import configs_from_args
+
+    config, service, _ = configs_from_args(["--env", "Hopper-v5", "--max-pending", "7"])
+    assert (config.world.n_clusters, config.world.n_workers, str(config.world.state_dir)) == (50, 1, "labelling_state")
+    assert service.n_threads == 7 and service.answerer_id.startswith("labelling-")
