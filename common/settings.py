@@ -257,7 +257,7 @@ def _build(cls: type[Any], values: Mapping[str, Any], prefix: str) -> Any:
     return cls(**kwargs)
 
 
-def read_toml(path: Path, cls: type, parse: bool = True) -> dict[str, Any]:
+def read_toml(path: Path, cls: type) -> dict[str, Any]:
     """A TOML file's values as dotted keys, each checked against ``cls``'s fields and parsed like the
     command line would (``ValueError`` naming the file and the key otherwise)."""
     try:

@@ -133,7 +133,7 @@ class World:
 
     def replay(self, segments: Sequence[Segment]) -> list[np.ndarray]:
         """The true rewards ``(T,)`` of each segment (``ItemError`` for the first that does not replay)."""
-        return self.pool.replay_segments(segments)()
+        return self.start_replay(segments)()
 
     def replay_pairs(self, segments: Sequence[Segment]) -> list[np.ndarray]:
         """Replay the flattened segments of pairs; errors name the pair and which of its segments."""

@@ -31,6 +31,7 @@ from network.server_cli import (
     EXIT_BAD_ARGUMENTS,
     STOP_POLL_S,
     add_network_arguments,
+    add_server_arguments,
     configure_logging,
     run_server,
     service_config_from_args,
@@ -51,8 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="labelling-server", description=description)
     settings.add_config_option(parser)
     settings.add_options(parser, LabellingConfig, defaults=WORLD_DEFAULTS)
-    parser.add_argument("--no-experts", action="store_true", help="load no experts (as --expert-dir none)")
-    parser.add_argument("--log-level", default="INFO", help="logging level: DEBUG, INFO, WARNING (default: INFO)")
+    add_server_arguments(parser, expert_dir_dest="world.expert_dir")
     add_network_arguments(parser, answerer="labelling", listen=DEFAULT_LISTEN,
                           pending_help="queries waiting for people before 'overloaded'")  # fmt: skip
     return parser
@@ -62,8 +62,6 @@ def configs_from_args(argv: Sequence[str] | None) -> tuple[LabellingConfig, Serv
     """The server's and its service's configuration (defaults, ``--config FILE``, the options), and
     the logging level."""
     args, values = settings.parse_args(build_parser(), LabellingConfig, argv, defaults=WORLD_DEFAULTS)
-    if args.no_experts:
-        values["world.expert_dir"] = None
     config: LabellingConfig = settings.build(LabellingConfig, values)
     if not _is_loopback(config.host) and not config.token:
         raise ValueError(f"--host {config.host} exposes the page beyond this machine: give --token too")

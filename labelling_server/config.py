@@ -7,8 +7,8 @@ from pathlib import Path
 
 from common.settings import option
 from ground_truth.config import WorldConfig
-from network.server_cli import parse_types
 from protocol import FeedbackType
+from protocol.kinds import feedback_type_names, parse_feedback_types
 
 WORLD_DEFAULTS = {
     "world.state_dir": Path("labelling_state"),
@@ -27,7 +27,7 @@ class LabellingConfig:
     """The environment, its experts (the behaviours people choose among), calibration and clusters."""
     feedback_types: tuple[FeedbackType, ...] = field(
         default=tuple(FeedbackType),
-        metadata=option(flag="--types", parse=parse_types, show=lambda ts: [t.value for t in ts]),
+        metadata=option(flag="--types", parse=parse_feedback_types, show=feedback_type_names),
     )
     """Comma-separated feedback types people answer here (others: unsupported_type)."""
     host: str = "127.0.0.1"

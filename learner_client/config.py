@@ -11,6 +11,7 @@ from pathlib import Path
 
 from common.settings import option
 from protocol import FeedbackType
+from protocol.kinds import feedback_type_names, parse_feedback_types
 
 REWARD_SHIFT = 2.0
 """Added to the joint reward (in standardised units), which is then clipped at 0, so that it is
@@ -50,16 +51,6 @@ class SegmentChoice(StrEnum):
     """Those the type's masks disagree most about."""
 
 
-def parse_types(text: str) -> tuple[FeedbackType, ...]:
-    """``rating,comparison`` (or ``all``) as feedback types, each once."""
-    if text.strip() == "all":
-        return tuple(FeedbackType)
-    try:
-        return tuple(dict.fromkeys(FeedbackType(t.strip()) for t in text.split(",") if t.strip()))
-    except ValueError as error:
-        raise ValueError(f"{error}; types are {', '.join(t.value for t in FeedbackType)} or all") from None
-
-
 def parse_weights(text: str) -> dict[FeedbackType, float]:
     """``rating=2,comparison=1`` as a weight per feedback type."""
     weights: dict[FeedbackType, float] = {}
@@ -70,10 +61,6 @@ def parse_weights(text: str) -> dict[FeedbackType, float]:
         except ValueError:
             raise ValueError(f"expected type=weight pairs like rating=2,comparison=1, got {part!r}") from None
     return weights
-
-
-def _show_types(types: tuple[FeedbackType, ...]) -> list[str]:
-    return [t.value for t in types]
 
 
 def _show_weights(weights: dict[FeedbackType, float]) -> dict[str, float]:
@@ -150,7 +137,8 @@ class LearnerConfig:
     reward: RewardSource = RewardSource.LEARNED
     """learned: from feedback; true: the environment's own reward (the baseline, nothing asked)."""
     feedback_types: tuple[FeedbackType, ...] = field(
-        default=tuple(FeedbackType), metadata=option(flag="--types", parse=parse_types, show=_show_types)
+        default=tuple(FeedbackType),
+        metadata=option(flag="--types", parse=parse_feedback_types, show=feedback_type_names),
     )
     """Comma-separated feedback types to ask for, or all."""
     budget: int = 1000

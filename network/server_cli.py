@@ -10,12 +10,11 @@ import sys
 import threading
 import uuid
 from collections.abc import Callable
-from pathlib import Path
 
 import zenoh
 
 from network.answerer import ServiceConfig
-from protocol import DEFAULT_NAMESPACE, FeedbackType
+from protocol import DEFAULT_NAMESPACE
 
 EXIT_OK = 0
 EXIT_BAD_ARGUMENTS = 2
@@ -28,13 +27,12 @@ wakes, so a long wait would delay the stop by as much."""
 log = logging.getLogger(__name__)
 
 
-def add_answerer_arguments(
-    parser: argparse.ArgumentParser, *, types_help: str, experts_help: str, default_expert_dir: Path | None
-) -> None:
-    """``--types``, ``--expert-dir`` and ``--no-experts``, as every answerer takes them."""
-    parser.add_argument("--types", default=",".join(t.value for t in FeedbackType), help=types_help)
-    parser.add_argument("--expert-dir", type=Path, default=default_expert_dir, help=experts_help)
-    parser.add_argument("--no-experts", action="store_true", help="load no experts")
+def add_server_arguments(parser: argparse.ArgumentParser, *, expert_dir_dest: str) -> None:
+    """``--no-experts`` (the same setting as ``--expert-dir none``, stored at ``expert_dir_dest``) and
+    ``--log-level``, as both servers take them."""
+    parser.add_argument("--no-experts", dest=expert_dir_dest, action="store_const", const=None,
+                        default=argparse.SUPPRESS, help="load no experts (as --expert-dir none)")  # fmt: skip
+    parser.add_argument("--log-level", default="INFO", help="logging level: DEBUG, INFO, WARNING (default: INFO)")
 
 
 def add_network_arguments(parser: argparse.ArgumentParser, *, answerer: str, listen: str, pending_help: str) -> None:
@@ -65,17 +63,6 @@ def service_config_from_args(
         max_pending=args.max_pending,
         n_threads=ServiceConfig.n_threads if n_threads is None else n_threads,
     )
-
-
-def parse_types(text: str) -> tuple[FeedbackType, ...]:
-    """``rating,comparison`` as feedback types (ValueError naming the known ones)."""
-    try:
-        types = tuple(FeedbackType(t.strip()) for t in text.split(",") if t.strip())
-    except ValueError as error:
-        raise ValueError(f"--types: {error}; known: {', '.join(t.value for t in FeedbackType)}") from None
-    if not types:
-        raise ValueError("--types: name at least one feedback type")
-    return types
 
 
 def configure_logging(level: str) -> None:

@@ -17,6 +17,7 @@ from network.server_cli import (
     EXIT_BAD_ARGUMENTS,
     STOP_POLL_S,
     add_network_arguments,
+    add_server_arguments,
     configure_logging,
     run_server,
     service_config_from_args,
@@ -37,8 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     settings.add_config_option(parser)
     settings.add_options(parser, OracleConfig)
-    parser.add_argument("--no-experts", action="store_true", help="load no experts (as --expert-dir none)")
-    parser.add_argument("--log-level", default="INFO", help="logging level: DEBUG, INFO, WARNING (default: INFO)")
+    add_server_arguments(parser, expert_dir_dest="world.expert_dir")
     add_network_arguments(
         parser, answerer="oracle", listen=DEFAULT_LISTEN, pending_help="queued queries before 'overloaded'"
     )
@@ -49,8 +49,6 @@ def configs_from_args(argv: Sequence[str] | None) -> tuple[OracleConfig, Service
     """The oracle's and its service's configuration (defaults, then ``--config FILE``, then the
     options), and the logging level."""
     args, values = settings.parse_args(build_parser(), OracleConfig, argv)
-    if args.no_experts:
-        values["world.expert_dir"] = None
     oracle: OracleConfig = settings.build(OracleConfig, values)
     return oracle, service_config_from_args(args, answerer="oracle", listen=DEFAULT_LISTEN), args.log_level
 

@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 
 from common.settings import option
 from ground_truth.config import WorldConfig
-from network.server_cli import parse_types
 from oracle_server.teacher import TeacherConfig
 from protocol import FeedbackType
+from protocol.kinds import feedback_type_names, parse_feedback_types
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,7 @@ class OracleConfig:
     """The simulated teacher's noise and irrationalities."""
     feedback_types: tuple[FeedbackType, ...] = field(
         default=tuple(FeedbackType),
-        metadata=option(flag="--types", parse=parse_types, show=lambda ts: [t.value for t in ts]),
+        metadata=option(flag="--types", parse=parse_feedback_types, show=feedback_type_names),
     )
     """Comma-separated types it answers; the others get unsupported_type (people may answer them elsewhere)."""
     rating_window: int = 10_000

@@ -151,3 +151,25 @@ PAIR_TYPES: tuple[FeedbackType, ...] = pair_types()
 """Types whose items are pairs of segments."""
 ACTING_TYPES: tuple[FeedbackType, ...] = acting_types()
 """Types answered with behaviour: the oracle needs experts, a person needs behaviours to choose or a drive."""
+
+
+def parse_feedback_types(text: str) -> tuple[FeedbackType, ...]:
+    """``rating,comparison`` (or ``all``) as feedback types, each once, in the order given.
+
+    Raises:
+        ValueError: an unknown name (the message lists the known ones), or none at all.
+    """
+    if text.strip() == "all":
+        return tuple(FeedbackType)
+    try:
+        types = tuple(dict.fromkeys(FeedbackType(t.strip()) for t in text.split(",") if t.strip()))
+    except ValueError as error:
+        raise ValueError(f"{error}; known: {', '.join(t.value for t in FeedbackType)}, or all") from None
+    if not types:
+        raise ValueError("name at least one feedback type")
+    return types
+
+
+def feedback_type_names(types: tuple[FeedbackType, ...]) -> list[str]:
+    """The names ``parse_feedback_types`` reads back."""
+    return [t.value for t in types]

@@ -100,10 +100,6 @@ def register(spec: EnvSpec) -> None:
         _REGISTRY[spec.env_id] = spec
 
 
-def known_ids() -> tuple[str, ...]:
-    return tuple(_REGISTRY)
-
-
 def spec_of(env_id: str) -> EnvSpec:
     """The environment's facts, registering it first if it comes from an entry point or is given as
     ``module:Class``.

@@ -74,7 +74,7 @@ def _description_set(encoder: FeatureEncoder, description: Description) -> PairS
     return PairSet(features, counts / max(counts.sum(), 1.0))
 
 
-Labeller = Callable[[Query, Reply, FeatureEncoder, LabelledItems, "RandomRollout | None"], None]
+Labeller = Callable[[Query, Reply, FeatureEncoder, LabelledItems, RandomRollout | None], None]
 """Adds the training items of one answered query of its type to ``LabelledItems``."""
 
 

@@ -62,3 +62,16 @@ def test_kind_of_and_the_items_of_every_message(name: str, make: typing.Callable
 def test_kind_of_refuses_what_is_not_a_query_or_reply() -> None:
     with pytest.raises(KeyError, match="ErrorReply"):
         kind_of(p.ErrorReply("q", "a", p.ErrorCode.INTERNAL, "x"))  # type: ignore[arg-type]
+
+
+def test_feedback_type_names_parse_with_all_and_each_once() -> None:
+    from protocol.kinds import feedback_type_names, parse_feedback_types
+
+    assert parse_feedback_types("all") == tuple(p.FeedbackType)
+    both = parse_feedback_types(" comparison,rating,comparison ")
+    assert both == (p.FeedbackType.COMPARISON, p.FeedbackType.RATING)
+    assert parse_feedback_types(",".join(feedback_type_names(both))) == both
+    with pytest.raises(ValueError, match="'ranking' is not a valid FeedbackType; known: rating"):
+        parse_feedback_types("ranking")
+    with pytest.raises(ValueError, match="name at least one"):
+        parse_feedback_types(" , ")
