@@ -15,6 +15,8 @@ CONFIGS: dict[str, list[str]] = {
     "mix_mean": ["--types", "all", "--combination", "mean"],
     "mix_round_robin": ["--types", "all", "--type-choice", "round_robin"],
     "mix_no_descriptive_preference": ["--types", ",".join(t for t in FeedbackType if t != "descriptive_preference")],
+    # The 500k mix collapsed once the chooser turned to corrections of a good agent (diagnosis.md).
+    "mix_no_correction": ["--types", ",".join(t for t in FeedbackType if t != "correction")],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, the uncertainty type choice,
 disagreement segment choice, inverse-variance combination."""
