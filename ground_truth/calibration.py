@@ -10,6 +10,7 @@ segments the oracle is asked about, over a configurable window.
 from __future__ import annotations
 
 import json
+import math
 import threading
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -152,23 +153,52 @@ class RatingBins:
         return int(np.clip(np.searchsorted(self.edges[1:-1], value, side="right") + 1, 1, N_BINS))
 
 
+WIDENING = 1.0
+"""How fast the rating range may widen: by at most this fraction of its width per ``window`` new
+returns, in proportion to how many arrive (see ``ReturnWindow``)."""
+
+
+class InvalidWindowState(ValueError):
+    """A persisted rating window that cannot be what this oracle saved (non-finite, implausible or
+    inconsistent values): it is quarantined and the window starts again from the calibration."""
+
+
 class ReturnWindow:
     """The returns the rating bins follow: the calibration returns, then displaced by the returns of
     the segments the oracle is asked about, ``window`` at most. ``window=0`` keeps the calibration
     bins fixed. Thread-safe.
+
+    The paper (section 3.2, appendix D.1) rates with ten equal-width bins over the range of the
+    returns; so do these, over ``[low, high]``, with one guard for a shared, online window: the range
+    follows the window's minimum and maximum exactly when they move inward or widen slowly, but
+    may widen by at most ``widening x width x n / window`` when ``n`` new returns arrive. On
+    ordinary data (returns inside the range, or an agent improving over many queries) the edges are
+    the paper's exactly. A few extreme segments cannot stretch the bins: 100 returns of 1e6 in a
+    window of 10,000 widen the range by at most 1 % per side (``widening`` 1), where an exact
+    maximum would put every ordinary segment in bin 1. The "equal" scale (10 % of the returns'
+    std) and the skip threshold are computed on the returns clipped to the range, so they are not
+    moved either; on ordinary data that clipping changes nothing.
     """
 
     def __init__(
-        self, calibration_returns: np.ndarray, window: int, skip_threshold: Callable[[np.ndarray], float | None]
+        self,
+        calibration_returns: np.ndarray,
+        window: int,
+        skip_threshold: Callable[[np.ndarray], float | None],
+        *,
+        widening: float = WIDENING,
     ) -> None:
         if len(calibration_returns) < 2:
             raise ValueError("the calibration set needs at least two segments to make rating bins")
         self._fixed = window == 0
+        self._window = window
+        self._widening = widening
         # Until online returns arrive, `window` of the calibration returns stand in.
         # A seeded random subsample: the returns are ordered by source, so a tail would be biased.
         order = np.random.default_rng(0).permutation(len(calibration_returns))
         initial = calibration_returns if self._fixed else calibration_returns[order[:window]]
         self._returns: deque[float] = deque(initial.tolist(), maxlen=None if self._fixed else window)
+        self._low, self._high = float(initial.min()), float(initial.max())
         self._skip_threshold = skip_threshold
         self._lock = threading.Lock()
         self._bins = self._make_bins()
@@ -179,31 +209,58 @@ class ReturnWindow:
             return self._bins
 
     def add(self, returns: Sequence[float]) -> None:
-        """Let the bins follow newly seen segment returns."""
+        """Let the bins follow newly seen segment returns (finite ones: see ``Oracle.observe``)."""
+        returns = [r for r in returns if math.isfinite(r)]
         if self._fixed or not returns:
             return
         with self._lock:
             self._returns.extend(returns)
             self.online_count += len(returns)
+            self._follow(len(returns))
             self._bins = self._make_bins()
 
     def values(self) -> np.ndarray:
         with self._lock:
             return np.fromiter(self._returns, dtype=np.float64)
 
-    def restore_online(self, returns: np.ndarray, online_count: int) -> None:
-        """Resume from a persisted window (see ``values``)."""
+    @property
+    def range(self) -> tuple[float, float]:
+        """The ``[low, high]`` the bins span now."""
+        with self._lock:
+            return self._low, self._high
+
+    def restore_online(self, returns: np.ndarray, online_count: int, low: float, high: float, largest: float) -> None:
+        """Resume from a persisted window (see ``values`` and ``range``).
+
+        Raises:
+            InvalidWindowState: the values are not finite, larger in magnitude than ``largest``,
+                more than the window holds, or the range is not inside them.
+        """
         if self._fixed:
             return
+        returns = np.asarray(returns, dtype=np.float64)
+        problem = _window_problem(returns, online_count, low, high, largest, self._window)
+        if problem:
+            raise InvalidWindowState(problem)
         with self._lock:
             self._returns.clear()
             self._returns.extend(returns.tolist())
-            self.online_count = online_count
+            self.online_count = int(online_count)
+            self._low, self._high = float(low), float(high)
             self._bins = self._make_bins()
 
-    def _make_bins(self) -> RatingBins:
+    def _follow(self, arrived: int) -> None:
         values = np.fromiter(self._returns, dtype=np.float64)
         low, high = float(values.min()), float(values.max())
+        step = self._widening * max(self._high - self._low, 1e-6) * arrived / self._window
+        new_low, new_high = max(low, self._low - step), min(high, self._high + step)
+        if new_low >= new_high:  # every return lies past the allowed range: a window's worth moved at once
+            new_low, new_high = low, high
+        self._low, self._high = new_low, new_high
+
+    def _make_bins(self) -> RatingBins:
+        low, high = self._low, self._high
+        values = np.clip(np.fromiter(self._returns, dtype=np.float64), low, high)
         if high <= low:
             high = low + 1e-6
         return RatingBins(
@@ -211,3 +268,20 @@ class ReturnWindow:
             std=float(values.std()),
             skip_threshold=self._skip_threshold(values),
         )
+
+
+def _window_problem(
+    returns: np.ndarray, online_count: object, low: float, high: float, largest: float, window: int
+) -> str | None:
+    """What is wrong with a persisted window, or None."""
+    if returns.ndim != 1 or not 2 <= len(returns) <= window:
+        return f"{returns.shape} returns, the window holds 2 to {window}"
+    if not np.isfinite(returns).all() or not np.isfinite([low, high]).all():
+        return "non-finite returns or range"
+    if np.abs(returns).max() > largest:
+        return f"a return of {float(np.abs(returns).max()):.3g}, past the plausible {largest:.3g}"
+    if not isinstance(online_count, (int, np.integer)) or online_count < 0:
+        return f"online count {online_count!r}"
+    if not returns.min() <= low <= high <= returns.max():
+        return f"range [{low}, {high}] outside the returns' [{returns.min()}, {returns.max()}]"
+    return None

@@ -13,14 +13,16 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sklearn.cluster import MiniBatchKMeans
 from threadpoolctl import ThreadpoolController
 
-from common.files import save_npz
+from common.files import quarantine, save_npz
 from common.threads import lower_priority
 
 log = logging.getLogger(__name__)
@@ -61,7 +63,6 @@ class ClusterModel:
         """``(k,)`` mean member reward; clusters without members get the mean over all members."""
         total = self.sums_reward.sum() / max(self.counts.sum(), 1)
         return np.where(self.counts > 0, self.sums_reward / np.maximum(self.counts, 1), total)
-
 
 
 class Features:
@@ -152,7 +153,7 @@ class StateActionClusters:
         self.dropped_batches = 0
         self.refits = 0
 
-        if path is not None and path.is_file() and self._load(path, n_clusters):
+        if path is not None and path.is_file() and self._load_or_quarantine(path, n_clusters):
             log.info(
                 "clusters: resumed %d clusters over %d buffered steps from %s", self.model.n_clusters, self._size, path
             )
@@ -177,8 +178,12 @@ class StateActionClusters:
 
     def add(self, observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
         """Hand new steps to the background thread; never blocks (drops the batch if it lags)."""
+        raw, rewards = self.features.raw(observations, actions), np.asarray(rewards, np.float64)
+        finite = np.isfinite(raw).all(axis=1) & np.isfinite(rewards)
+        if not finite.all():  # a NaN would spread to a centre and every description of its cluster
+            raw, rewards = raw[finite], rewards[finite]
         try:
-            self._incoming.put_nowait((self.features.raw(observations, actions), np.asarray(rewards, np.float64)))
+            self._incoming.put_nowait((raw, rewards))
         except queue.Full:
             self.dropped_batches += 1
 
@@ -351,6 +356,14 @@ class StateActionClusters:
             buffer_size=self._buffer_size,
         )
 
+    def _load_or_quarantine(self, path: Path, n_clusters: int) -> bool:
+        """``_load``, with a file that fails validation moved aside (logged) instead of trusted."""
+        try:
+            return self._load(path, n_clusters)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+            quarantine(path, f"{type(error).__name__}: {error}")
+            return False
+
     def _load(self, path: Path, n_clusters: int) -> bool:
         with np.load(path, allow_pickle=False) as data:
             if data["centers"].shape[1] != len(self.features.mean) or int(data["buffer_size"]) != self._buffer_size:
@@ -361,6 +374,7 @@ class StateActionClusters:
                     "clusters: %s has %d clusters, %d asked; re-fitting", path, len(data["centers"]), n_clusters
                 )
                 return False
+            _check_persisted(data, self._buffer_size)
             self._model = ClusterModel(
                 data["centers"],
                 data["sums_obs"],
@@ -379,3 +393,22 @@ class StateActionClusters:
         )
         self._kmeans.partial_fit(self.features.scaled(self._raw[: min(self._size, 1024)]))
         return True
+
+
+def _check_persisted(data: Any, buffer_size: int) -> None:
+    """Raise ``ValueError`` unless persisted clusters are finite and consistent (a NaN centre or
+    cluster reward would be answered to every asker of descriptions)."""
+    arrays = {
+        name: np.asarray(data[name])
+        for name in ("centers", "sums_obs", "sums_act", "sums_reward", "counts", "raw", "rewards")
+    }
+    for name, array in arrays.items():
+        if array.dtype.kind in "fc" and not np.isfinite(array).all():
+            raise ValueError(f"{name} holds non-finite values")
+    k = len(arrays["centers"])
+    if any(len(arrays[name]) != k for name in ("sums_obs", "sums_act", "sums_reward", "counts")):
+        raise ValueError("per-cluster arrays of different lengths")
+    if (arrays["counts"] < 0).any():
+        raise ValueError("negative cluster counts")
+    if len(arrays["raw"]) != len(arrays["rewards"]) or len(arrays["raw"]) > buffer_size:
+        raise ValueError(f"{len(arrays['raw'])} buffered steps, {len(arrays['rewards'])} rewards, buffer {buffer_size}")

@@ -8,11 +8,16 @@ or, with ``n_workers=0``, inline behind a lock.
 
 from __future__ import annotations
 
-import itertools
+import functools
+import logging
 import multiprocessing
+import os
 import threading
-from collections.abc import Callable, Sequence
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Concatenate, ParamSpec, TypeVar
@@ -20,10 +25,13 @@ from typing import Any, Concatenate, ParamSpec, TypeVar
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
+from common.work import ANONYMOUS, Job, current_job
 from experts.loading import Expert, load_expert
-from protocol import ItemError, Segment, SimState
+from protocol import ErrorCode, ItemError, Segment, SimState
 from simulation.segments import discounted_return
 from simulation.simulators import (
+    ActionOutOfRange,
+    ImplausibleState,
     ReplayMismatch,
     RestoreError,
     Rollout,
@@ -32,6 +40,8 @@ from simulation.simulators import (
     replay,
     rollout_batch,
 )
+
+log = logging.getLogger(__name__)
 
 P = ParamSpec("P")
 R = TypeVar("R")
@@ -125,29 +135,34 @@ class GroundTruth:
         for i, segment in enumerate(segments):
             try:
                 rewards.append(replay(sim, segment, rtol=self.rtol, atol=self.atol))
-            except (RestoreError, ReplayMismatch) as error:
-                raise ItemError(first_index + i, str(error)) from None
+            except (RestoreError, ReplayMismatch, ActionOutOfRange) as error:
+                raise ItemError(first_index + i, str(error), error_code(error)) from None
         return rewards
 
-    def expert_rollouts(self, expert_index: int, starts: Sequence[SimState], horizon: int) -> list[Rollout]:
+    def expert_rollouts(
+        self, expert_index: int, starts: Sequence[SimState], horizon: int, first_index: int = 0
+    ) -> list[Rollout]:
         """Rollouts of one expert from each start state, its policy batched across them."""
         expert = self.experts[expert_index]
-        return self._rollouts(starts, horizon, expert.act)
+        return self._rollouts(starts, horizon, expert.act, first_index)
 
-    def random_rollouts(self, starts: Sequence[SimState], horizon: int, seed: int) -> list[Rollout]:
+    def random_rollouts(
+        self, starts: Sequence[SimState], horizon: int, seed: int, first_index: int = 0
+    ) -> list[Rollout]:
         """Rollouts of uniformly random actions from each start state."""
         space = self._sims[0].action_space
         space.seed(seed)
-        return self._rollouts(starts, horizon, lambda obs: np.stack([space.sample() for _ in obs]))
+        return self._rollouts(starts, horizon, lambda obs: np.stack([space.sample() for _ in obs]), first_index)
 
-    def _rollouts(self, starts: Sequence[SimState], horizon: int, act: Any) -> list[Rollout]:
+    def _rollouts(self, starts: Sequence[SimState], horizon: int, act: Any, first_index: int) -> list[Rollout]:
         # Batches of at most MAX_BATCHED_SIMS simulators bound the memory a worker holds.
         sims = self.sims(min(len(starts), MAX_BATCHED_SIMS))
         for i, start in enumerate(starts):
             try:
                 sims[i % len(sims)].restore(start)
             except RestoreError as error:
-                raise ItemError(i, f"start state does not restore: {error}") from None
+                detail = f"start state does not restore: {error}"
+                raise ItemError(first_index + i, detail, error_code(error)) from None
         rollouts: list[Rollout] = []
         for first in range(0, len(starts), len(sims)):
             batch = list(starts[first : first + len(sims)])
@@ -186,13 +201,26 @@ class GroundTruth:
         )
 
 
+def error_code(error: Exception) -> ErrorCode:
+    """The error code of a simulation failure: the more precise refusals first."""
+    if isinstance(error, ActionOutOfRange):
+        return ErrorCode.ACTION_OUT_OF_RANGE
+    if isinstance(error, ImplausibleState):
+        return ErrorCode.IMPLAUSIBLE_STATE
+    return ErrorCode.SEGMENT_DOES_NOT_REPLAY
+
+
 # --- worker processes --------------------------------------------------------------------------
 
 _WORKER: GroundTruth | None = None
 
+PARENT_POLL_S = 0.5
+"""How often a worker checks that the oracle that started it is alive."""
+
 
 def _init_worker(env_id: str, expert_paths: list[Path], checkpoint_paths: list[Path], rtol: float, atol: float) -> None:
     global _WORKER
+    _exit_with_parent(os.getppid())
     import torch
 
     torch.set_num_threads(1)  # as fast or faster at these sizes, and leaves cores to other workers
@@ -200,14 +228,98 @@ def _init_worker(env_id: str, expert_paths: list[Path], checkpoint_paths: list[P
     _WORKER = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol)
 
 
+def _exit_with_parent(parent: int) -> None:
+    """Exit when ``parent`` dies, by any signal (``kill -9`` included): a worker holds ~370 MiB and
+    would otherwise wait on its task pipe forever. A thread watching ``getppid`` (the worker is
+    re-parented when its parent dies) rather than ``PR_SET_PDEATHSIG``, which fires when the
+    *thread* that spawned the worker ends: after a restart, that is a pool's short-lived thread."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _call_worker(method: Callable[..., R], args: tuple[Any, ...], kwargs: dict[str, Any]) -> R:
     assert _WORKER is not None, "worker not initialised"
     return method(_WORKER, *args, **kwargs)
 
 
+class WorkerDied(RuntimeError):
+    """Simulation workers died every time they worked on this (``MAX_RETRIES``; the pool heals)."""
+
+
+MAX_RETRIES = 2
+"""Times a task whose worker died is run again on a fresh pool. More than once: a restart under load
+takes seconds, and the next kill (a soak kills one a minute) may find the same task. Not forever: a
+task that itself crashes workers would break the pool for every asker."""
+
+
+CHUNK_STEPS = 1000
+"""Simulated steps per task, about one long item: work is queued in tasks of this size (at least
+one item each), so another asker's small query waits for at most about one task per worker. Each
+task costs ~1 ms of inter-process overhead; a 50-step segment replays in ~1-2 ms."""
+
+
+@dataclass
+class _Task:
+    """One call of a ``GroundTruth`` method, waiting for a worker."""
+
+    method: Callable[..., Any]
+    args: tuple[Any, ...]
+    kwargs: dict[str, Any]
+    future: Future[Any]
+    job: Job | None
+    retries: int = 0
+    started: bool = False
+
+    @property
+    def lane(self) -> str:
+        return self.job.asker if self.job is not None else ANONYMOUS
+
+
+class FairQueue:
+    """Tasks waiting for a worker: first in, first out per asker, askers served in turn.
+
+    Round robin over askers with waiting work: an asker with a hundred tasks queued delays another
+    asker's task by at most one of its own tasks per worker, not by all of them.
+    """
+
+    def __init__(self) -> None:
+        self._lanes: OrderedDict[str, deque[_Task]] = OrderedDict()
+
+    def put(self, task: _Task, *, first: bool = False) -> None:
+        lane = self._lanes.setdefault(task.lane, deque())
+        lane.appendleft(task) if first else lane.append(task)
+
+    def take(self) -> _Task | None:
+        """The next task: the first of the asker whose turn it is (that asker then goes last)."""
+        if not self._lanes:
+            return None
+        asker, lane = next(iter(self._lanes.items()))
+        task = lane.popleft()
+        del self._lanes[asker]
+        if lane:
+            self._lanes[asker] = lane
+        return task
+
+    def __len__(self) -> int:
+        return sum(len(lane) for lane in self._lanes.values())
+
+    def __iter__(self) -> Iterator[_Task]:
+        return (task for lane in self._lanes.values() for task in lane)
+
+
 class GroundTruthPool:
     """Runs ``GroundTruth`` methods in worker processes (or inline with ``n_workers=0``), each call
     typed by the method it runs.
+
+    Calls are queued in a ``FairQueue`` (per asker: ``common.work.current_job``) and handed to the
+    workers one task per free worker; the queued tasks of a job that has ended are dropped. A worker
+    that dies is replaced: the process pool breaks as a whole (``BrokenProcessPool``), so a fresh one
+    takes its place, and every task that was running on the broken one is retried there (``MAX_RETRIES``).
 
     Start it before opening a Zenoh session. Calls return futures.
     """
@@ -223,50 +335,165 @@ class GroundTruthPool:
         atol: float,
     ) -> None:
         self.n_workers = n_workers
-        self._lock = threading.Lock()
+        self.restarts = 0
+        """Times a broken process pool was replaced."""
+        self.dropped = 0
+        """Queued tasks dropped unrun because their query had ended (refused, failed)."""
+        self._initargs = (env_id, list(expert_paths), list(checkpoint_paths), rtol, atol)
+        self._lock = threading.Lock()  # the queue, the running count and the executor
         self._local: GroundTruth | None = None
-        self._pool: ProcessPoolExecutor | None = None
+        self._executor: ProcessPoolExecutor | None = None
+        self._queue = FairQueue()
+        self._running = 0
+        self._closed = False
         if n_workers == 0:
             self._local = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol)
         else:
-            self._pool = ProcessPoolExecutor(
-                max_workers=n_workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker,
-                initargs=(env_id, list(expert_paths), list(checkpoint_paths), rtol, atol),
-            )
+            self._executor = self._new_executor()
         self.info: EnvInfo = self.submit(GroundTruth.info).result()
+
+    def _new_executor(self) -> ProcessPoolExecutor:
+        """A process pool with all its workers starting now: it would start them one at a time,
+        as tasks found none idle, and the first queries after a start or a restart would wait for
+        a worker's ~3 s start-up (torch, the experts)."""
+        executor = ProcessPoolExecutor(
+            max_workers=self.n_workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=self._initargs,
+        )
+        for _ in range(self.n_workers):  # submitted together: none is idle yet, so each starts a worker
+            executor.submit(os.getpid)
+        return executor
 
     def submit(self, method: Callable[Concatenate[GroundTruth, P], R], *args: P.args, **kwargs: P.kwargs) -> Future[R]:
         """Run a ``GroundTruth`` method (e.g. ``GroundTruth.collect``) in a worker, typed by its signature."""
-        if self._pool is not None:
-            return self._pool.submit(_call_worker, method, args, kwargs)
         future: Future[R] = Future()
-        assert self._local is not None
-        with self._lock:  # simulators are not thread-safe
-            try:
-                future.set_result(method(self._local, *args, **kwargs))
-            except BaseException as error:  # handed to the caller through the future, as a pool would
-                future.set_exception(error)
+        if self._local is not None:
+            with self._lock:  # simulators are not thread-safe
+                try:
+                    future.set_result(method(self._local, *args, **kwargs))
+                except BaseException as error:  # handed to the caller through the future, as a pool would
+                    future.set_exception(error)
+            return future
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the simulation pool is closed")
+            self._queue.put(_Task(method, args, kwargs, future, current_job()))
+        self._dispatch()
         return future
 
-    def expert_rollouts(self, expert_index: int, starts: Sequence[SimState], horizon: int) -> Future[list[Rollout]]:
-        """Start one expert's rollouts from every start state."""
-        return self.submit(GroundTruth.expert_rollouts, expert_index, list(starts), horizon)
+    # --- scheduling -----------------------------------------------------------------------------
+
+    def _dispatch(self) -> None:
+        """Hand queued tasks to free workers (outside the lock: a done callback may run at once)."""
+        while True:
+            with self._lock:
+                task = self._next_task()
+                if task is None:
+                    return
+                self._running += 1
+                executor = self._executor
+            assert executor is not None
+            inner: Future[Any]
+            try:
+                inner = executor.submit(_call_worker, task.method, task.args, task.kwargs)
+            except (BrokenProcessPool, RuntimeError) as error:  # broken, or shut down by a restart
+                inner = Future()
+                inner.set_exception(BrokenProcessPool(str(error)))
+            inner.add_done_callback(functools.partial(self._finished, task, executor))
+
+    def _next_task(self) -> _Task | None:
+        """The next task to run, if a worker is free (called with the lock held)."""
+        while self._running < self.n_workers:
+            task = self._queue.take()
+            if task is None:
+                return None
+            if task.job is not None and task.job.ended:  # its query is done with: nobody waits for it
+                task.future.cancel()
+                self.dropped += 1
+                continue
+            if not task.started:
+                if not task.future.set_running_or_notify_cancel():
+                    continue  # the caller cancelled it
+                task.started = True
+            return task
+        return None
+
+    def _finished(self, task: _Task, executor: ProcessPoolExecutor, done: Future[Any]) -> None:
+        error = done.exception()
+        if isinstance(error, BrokenProcessPool):
+            self._replace(executor)
+            if task.retries < MAX_RETRIES and not (task.job is not None and task.job.ended):
+                task.retries += 1
+                with self._lock:
+                    self._running -= 1
+                    self._queue.put(task, first=True)
+                self._dispatch()
+                return
+            error = WorkerDied(
+                f"simulation workers died {MAX_RETRIES + 1} times while working on this; the pool was replaced"
+            )
+        with self._lock:
+            self._running -= 1
+        if error is not None:
+            task.future.set_exception(error)
+        else:
+            task.future.set_result(done.result())
+        self._dispatch()
+
+    def _replace(self, broken: ProcessPoolExecutor) -> None:
+        """Replace the executor ``broken`` (once, however many of its tasks report it)."""
+        with self._lock:
+            if self._executor is not broken or self._closed:
+                return
+            self._executor = self._new_executor()
+            self.restarts += 1
+        log.warning("a simulation worker died: the pool was replaced (restart %d)", self.restarts)
+        broken.shutdown(wait=False, cancel_futures=True)
+
+    def queued(self) -> int:
+        """Tasks waiting for a worker (those of ended jobs too, until a worker frees up and drops them)."""
+        with self._lock:
+            return len(self._queue)
+
+    def alive_workers(self) -> int:
+        """Worker processes running now (fewer than ``n_workers`` while a replacement starts up)."""
+        if self._executor is None:
+            return 0
+        processes = getattr(self._executor, "_processes", None) or {}  # the executor's own table
+        return sum(1 for process in list(processes.values()) if process.is_alive())
+
+    # --- the calls ------------------------------------------------------------------------------
+
+    def expert_rollouts(
+        self, expert_index: int, starts: Sequence[SimState], horizon: int
+    ) -> Callable[[], list[Rollout]]:
+        """Start one expert's rollouts from every start state (in tasks of about ``CHUNK_STEPS``);
+        call the result to wait for them."""
+        per_task = max(1, min(MAX_BATCHED_SIMS, CHUNK_STEPS // max(horizon, 1)))
+        futures = [
+            self.submit(GroundTruth.expert_rollouts, expert_index, list(starts[a:b]), horizon, a)
+            for a, b in _chunks(len(starts), per_task)
+        ]
+        return _gather(futures)
 
     def collect(self, policy_path: Path | None, steps: int, seed: int) -> Future[Trajectory]:
         """Start collecting a calibration policy's steps (random actions for None)."""
         return self.submit(GroundTruth.collect, policy_path, steps, seed)
 
     def replay_segments(self, segments: Sequence[Segment]) -> Callable[[], list[np.ndarray]]:
-        """Start replaying every segment (the batch split across workers); call the result to wait
-        for the true rewards ``(T,)`` of each.
+        """Start replaying every segment (in tasks of about ``CHUNK_STEPS``, spread over the
+        workers); call the result to wait for the true rewards ``(T,)`` of each.
 
         The returned function raises ``ItemError`` for the first segment that does not replay.
         """
-        chunks = _split(len(segments), max(1, self.n_workers))
-        futures = [self.submit(GroundTruth.replay_segments, list(segments[a:b]), a) for a, b in chunks]
-        return lambda: [rewards for future in futures for rewards in future.result()]
+        total = sum(len(s) for s in segments)
+        budget = max(1, min(CHUNK_STEPS, -(-total // max(1, self.n_workers))))
+        futures = [
+            self.submit(GroundTruth.replay_segments, list(segments[a:b]), a) for a, b in _step_chunks(segments, budget)
+        ]
+        return _gather(futures)
 
     def best_expert_rollouts(
         self, starts: Sequence[SimState], horizons: Sequence[int], gamma: float
@@ -274,10 +501,10 @@ class GroundTruthPool:
         """Start every expert's rollouts (experts in parallel); call the result to wait for, per start,
         the rollout of at most ``horizons[i]`` steps with the highest discounted return."""
         longest = max(horizons)
-        futures = [self.expert_rollouts(e, starts, longest) for e in range(len(self.info.expert_names))]
+        waits = [self.expert_rollouts(e, starts, longest) for e in range(len(self.info.expert_names))]
 
         def best() -> list[Rollout]:
-            candidates = [[r.truncated(h) for r, h in zip(f.result(), horizons, strict=True)] for f in futures]
+            candidates = [[r.truncated(h) for r, h in zip(wait(), horizons, strict=True)] for wait in waits]
             return [
                 max((rollouts[i] for rollouts in candidates), key=lambda r: discounted_return(r.rewards, gamma))
                 for i in range(len(starts))
@@ -285,14 +512,47 @@ class GroundTruthPool:
 
         return best
 
+    def start_random_rollouts(self, starts: Sequence[SimState], horizon: int, seed: int) -> Callable[[], list[Rollout]]:
+        """Start random behaviour from each start state (one seed per task: ``seed + first index``)."""
+        per_task = max(1, min(MAX_BATCHED_SIMS, CHUNK_STEPS // max(horizon, 1)))
+        futures = [
+            self.submit(GroundTruth.random_rollouts, list(starts[a:b]), horizon, seed + a, a)
+            for a, b in _chunks(len(starts), per_task)
+        ]
+        return _gather(futures)
+
     def random_rollouts(self, starts: Sequence[SimState], horizon: int, seed: int) -> list[Rollout]:
-        return self.submit(GroundTruth.random_rollouts, list(starts), horizon, seed).result()
+        return self.start_random_rollouts(starts, horizon, seed)()
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            self._closed = True
+            executor = self._executor
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
 
 
-def _split(n: int, parts: int) -> list[tuple[int, int]]:
-    bounds = np.linspace(0, n, min(parts, n) + 1).astype(int)
-    return [(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
+def _gather(futures: Sequence[Future[list[R]]]) -> Callable[[], list[R]]:
+    """Wait for every future, in order, and concatenate their lists (the first error is raised)."""
+
+    def wait() -> list[R]:
+        return [item for future in futures for item in future.result()]
+
+    return wait
+
+
+def _chunks(n: int, size: int) -> list[tuple[int, int]]:
+    return [(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+def _step_chunks(segments: Sequence[Segment], budget: int) -> list[tuple[int, int]]:
+    """Consecutive ranges of segments of about ``budget`` steps each (at least one segment)."""
+    bounds, steps, first = [], 0, 0
+    for i, segment in enumerate(segments):
+        steps += len(segment)
+        if steps >= budget:
+            bounds.append((first, i + 1))
+            first, steps = i + 1, 0
+    if first < len(segments):
+        bounds.append((first, len(segments)))
+    return bounds

@@ -20,7 +20,8 @@ from experts.loading import ExpertFiles
 from ground_truth.calibration import CalibrationSet, build_calibration_set
 from ground_truth.clusters import ClusterModel, StateActionClusters
 from ground_truth.config import WorldConfig
-from ground_truth.pool import EnvInfo, GroundTruth, GroundTruthPool
+from ground_truth.plausibility import Plausibility
+from ground_truth.pool import EnvInfo, GroundTruthPool
 from protocol import (
     ACTING_TYPES,
     AnswerError,
@@ -71,6 +72,9 @@ class World:
             path=config.env_state_dir / CLUSTERS_FILE,
         )
         self.clusters.start()
+        self.plausibility = Plausibility.from_steps(calibration.observations, calibration.rewards)
+        self.implausible_segments = 0
+        """Replayed segments kept out of the shared state (``observe``)."""
         if not self.info.expert_names:
             log.warning(
                 "no experts for %s: demonstrations and corrections cannot be answered "
@@ -164,9 +168,9 @@ class World:
         """Per start state: every expert's rollout, then one of random behaviour (``ItemError`` for a
         start that does not restore)."""
         experts = range(len(self.info.expert_names))
-        futures = [self.pool.expert_rollouts(e, starts, horizon) for e in experts]
-        futures.append(self.pool.submit(GroundTruth.random_rollouts, list(starts), horizon, seed))
-        per_policy = [future.result() for future in futures]
+        waits = [self.pool.expert_rollouts(e, starts, horizon) for e in experts]
+        waits.append(self.pool.start_random_rollouts(starts, horizon, seed))
+        per_policy = [wait() for wait in waits]
         return [[rollouts[i] for rollouts in per_policy] for i in range(len(starts))]
 
     # --- clusters ---------------------------------------------------------------------------------
@@ -201,8 +205,21 @@ class World:
         populated = model.mean_rewards()[model.counts > 0]
         return float(populated.min()), float(populated.max())
 
+    def plausible(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray]) -> list[bool]:
+        """Per replayed segment: whether its steps may enter shared state (``Plausibility``).
+        Counts those that may not."""
+        verdicts = [self.plausibility.segment(s.observations, r) for s, r in zip(segments, rewards, strict=True)]
+        if not all(verdicts):
+            self.implausible_segments += verdicts.count(False)
+            log.warning("%d of %d segments replayed but are implausible: kept out of the shared state",
+                        verdicts.count(False), len(verdicts))  # fmt: skip
+        return verdicts
+
     def observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray]) -> None:
-        """Let the k-means buffer follow the segments answerers were asked about."""
+        """Let the k-means buffer follow the segments answerers were asked about (pass only
+        plausible ones: see ``plausible``)."""
+        if not segments:
+            return
         observations = np.concatenate([s.observations for s in segments]).astype(np.float64)
         actions = np.concatenate([s.actions for s in segments])
         self.clusters.add(observations, actions, np.concatenate(rewards))
@@ -221,9 +238,13 @@ class World:
             "cluster_version": self.clusters.model.version,
             "cluster_refits": self.clusters.refits,
             "cluster_dropped_batches": self.clusters.dropped_batches,
+            "implausible_segments": self.implausible_segments,
             "experts": list(self.info.expert_names),
             "expert_algorithms": list(self.info.expert_algorithms),
             "workers": self.pool.n_workers,
+            "workers_alive": self.pool.alive_workers(),
+            "worker_restarts": self.pool.restarts,
+            "simulation_tasks_dropped": self.pool.dropped,
         }
 
     def save(self, *, wait: bool = True) -> None:
@@ -267,9 +288,7 @@ def load_or_build_calibration(
     (config.env_state_dir / CLUSTERS_FILE).unlink(missing_ok=True)
     sources: list[Path | None] = [*files.checkpoints, *files.experts, None]
     progress(f"calibration: collecting {config.calibration_steps} steps from each of {len(sources)} policies")
-    futures = [
-        pool.collect(source, config.calibration_steps, config.seed + i) for i, source in enumerate(sources)
-    ]
+    futures = [pool.collect(source, config.calibration_steps, config.seed + i) for i, source in enumerate(sources)]
     trajectories = [future.result() for future in futures]
     calibration = build_calibration_set(
         trajectories,

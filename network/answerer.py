@@ -26,10 +26,12 @@ from typing import Any, Protocol, cast
 import numpy as np
 import zenoh
 
+from common import work
 from network.zenoh_config import MSGPACK
 from protocol import (
     DEFAULT_NAMESPACE,
     QUERY_TYPES,
+    AnswerError,
     AnswererStatus,
     DecodeError,
     ErrorCode,
@@ -45,6 +47,7 @@ from protocol import (
     encode,
 )
 from protocol.codec import peek_query_id
+from protocol.limits import MAX_STRING_LENGTH
 from protocol.messages import check_id
 
 log = logging.getLogger(__name__)
@@ -162,6 +165,7 @@ class AnswererService:
         self.started_at = time.time()
         self._threads = ThreadPoolExecutor(max_workers=config.n_threads, thread_name_prefix="answer")
         self._pending = 0
+        self._pending_by_asker: dict[str, int] = {}
         self._pending_lock = threading.Lock()
         self._entities: list[Any] = []
         self._publishers: dict[FeedbackType, zenoh.Publisher] = {}
@@ -211,21 +215,41 @@ class AnswererService:
 
     def _admit(self, feedback_type: FeedbackType, query: zenoh.Query) -> None:
         received = time.perf_counter()
-        with self._pending_lock:
-            admitted = self._pending < self.config.max_pending
-            if admitted:
-                self._pending += 1
-        if not admitted:
-            message = f"queue full (limit {self.config.max_pending} pending queries); retry later or elsewhere"
-            self._reply_error(query, _peek_id(query), feedback_type, ErrorCode.OVERLOADED, message, received)
+        asker = asker_of(query)
+        refusal = self._take_slot(asker)
+        if refusal is not None:
+            self._reply_error(query, _peek_id(query), feedback_type, ErrorCode.OVERLOADED, refusal, received)
             return
         try:
-            self._threads.submit(self._serve, feedback_type, query, received)
+            self._threads.submit(self._serve, feedback_type, query, received, asker)
         except RuntimeError:  # the pool is shut down: we are stopping
-            self._release()
+            self._release(asker)
             self._reply_error(
                 query, _peek_id(query), feedback_type, ErrorCode.OVERLOADED, "the oracle is shutting down", received
             )
+
+    def _take_slot(self, asker: str) -> str | None:
+        """Admit a query of ``asker`` into the queue, or say why not.
+
+        Fair share: while the queue is full, each asker may hold at most ``max_pending`` divided
+        by the askers with queries pending (at least one). Without it, whoever retried fastest won
+        the freed slots: under overload some queries were refused 30 times in a row while others
+        got through.
+        """
+        with self._pending_lock:
+            held = self._pending_by_asker.get(asker, 0)
+            askers = len(self._pending_by_asker) + (0 if held else 1)
+            share = max(1, self.config.max_pending // askers)
+            if self._pending >= self.config.max_pending:
+                return f"queue full (limit {self.config.max_pending} pending queries); retry later or elsewhere"
+            if held >= share and self._pending >= self.config.max_pending // 2:
+                return (
+                    f"this asker holds {held} of the {self.config.max_pending} query slots, its fair share while "
+                    f"{askers} askers wait; retry when some are answered"
+                )
+            self._pending += 1
+            self._pending_by_asker[asker] = held + 1
+            return None
 
     def _on_status(self, query: zenoh.Query) -> None:
         with query:
@@ -240,7 +264,7 @@ class AnswererService:
 
     # --- answering (pool threads) ---------------------------------------------------------------
 
-    def _serve(self, feedback_type: FeedbackType, query: zenoh.Query, received: float) -> None:
+    def _serve(self, feedback_type: FeedbackType, query: zenoh.Query, received: float, asker: str) -> None:
         query_id: str | None = None
         released = False
         started = time.perf_counter()
@@ -256,14 +280,13 @@ class AnswererService:
                 )
             asked = cast(Query, message)
             answer_started = time.perf_counter()
-            reply = self.answerer.answer(asked)
-            answered = time.perf_counter()
-            data = encode(reply)
+            with work.job(asker, asked.query_id):  # its queued simulation is dropped when it ends
+                reply, data, answered = self._answer(asked)
             encoded = time.perf_counter()
             latency = encoded - received
             self.stats.record(feedback_type, latency, None)
             # Free the slot before the asker can see the reply, so its next query finds it free.
-            self._release()
+            self._release(asker)
             released = True
             self._send(
                 query,
@@ -280,13 +303,15 @@ class AnswererService:
             if not listened:
                 self.stats.count_record(published=False)
             publish = listened and self._first_publication(feedback_type, asked.query_id, data)
-        except ProtocolError as error:  # a DecodeError, or an AnswerError the answerer raised
-            self._fail(query, error.query_id or query_id, feedback_type, error.code, error.message, received, released)
+        except ProtocolError as error:  # the asker's: a DecodeError, or an AnswerError the answerer raised
+            code, text = error.code, error.message
+            self._fail(query, error.query_id or query_id, feedback_type, code, text, received, asker, released)
             return
         except Exception as error:  # any other failure is ours: log it, answer, keep serving
-            log.exception("internal error answering a %s query", feedback_type.value)
-            text = f"internal error ({type(error).__name__}: {error}); logged by the oracle"
-            self._fail(query, query_id, feedback_type, ErrorCode.INTERNAL, text, received, released)
+            cause = error.cause if isinstance(error, _Internal) else error
+            log.error("internal error answering a %s query", feedback_type.value, exc_info=cause)
+            text = f"internal error ({type(cause).__name__}: {cause}); logged by the answerer"
+            self._fail(query, query_id, feedback_type, ErrorCode.INTERNAL, text, received, asker, released)
             return
         if not publish:
             return
@@ -294,6 +319,23 @@ class AnswererService:
             env_id=self.env_id, query=asked, reply=reply, answered_at=time.time(), latency_s=latency
         )
         self._publish(feedback_type, record)
+
+    def _answer(self, query: Query) -> tuple[Reply, bytes, float]:
+        """The answerer's reply, its encoding, and when the answer (before encoding) was ready.
+
+        Only an ``AnswerError`` the answerer raises is the asker's fault. Any other failure, a
+        protocol one included (a reply that does not validate or encode because the answerer's own
+        state went bad, e.g. a NaN cluster reward), is the answerer's: ``_Internal``, so that it is
+        answered ``internal`` and logged, never ``bad_request``, which askers take as final.
+        """
+        try:
+            reply = self.answerer.answer(query)
+            answered = time.perf_counter()
+            return reply, encode(reply), answered
+        except AnswerError:
+            raise
+        except Exception as error:
+            raise _Internal(error) from error
 
     def _has_listeners(self, feedback_type: FeedbackType) -> bool:
         publisher = self._publishers.get(feedback_type)
@@ -330,10 +372,11 @@ class AnswererService:
         code: ErrorCode,
         message: str,
         received: float,
+        asker: str,
         released: bool,
     ) -> None:
         if not released:
-            self._release()
+            self._release(asker)
         self._reply_error(query, query_id, feedback_type, code, message, received)
 
     def _publish(self, feedback_type: FeedbackType, record: FeedbackRecord) -> None:
@@ -362,9 +405,32 @@ class AnswererService:
         finally:
             query.drop()
 
-    def _release(self) -> None:
+    def _release(self, asker: str) -> None:
         with self._pending_lock:
             self._pending -= 1
+            left = self._pending_by_asker[asker] - 1
+            if left:
+                self._pending_by_asker[asker] = left
+            else:
+                del self._pending_by_asker[asker]
+
+
+class _Internal(Exception):
+    """A failure of the answerer's own state or code while answering (see ``_answer``)."""
+
+    def __init__(self, cause: Exception) -> None:
+        super().__init__(str(cause))
+        self.cause = cause
+
+
+def asker_of(query: zenoh.Query) -> str:
+    """Who asked: the ``asker`` parameter of the query's selector (``rlhf/query/...?asker=<id>``,
+    ``docs/protocol.md`` § 2), or ``common.work.ANONYMOUS``. Fair shares are per asker."""
+    try:
+        named = query.parameters.get("asker")
+    except Exception:  # a selector Zenoh accepted but whose parameters do not parse
+        return work.ANONYMOUS
+    return named[:MAX_STRING_LENGTH] if named else work.ANONYMOUS
 
 
 def _valid_id(query_id: str | None) -> str:

@@ -168,7 +168,7 @@ def wait_until_answering(
 
 def _loopback_port(endpoint: str) -> int | None:
     prefix = "tcp/127.0.0.1:"
-    return int(endpoint[len(prefix):]) if endpoint.startswith(prefix) else None
+    return int(endpoint[len(prefix) :]) if endpoint.startswith(prefix) else None
 
 
 def group_alive(pgid: int) -> bool:

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import zenoh
 
 from common import settings
+from common.files import save_text
 from network.answerer import AnswererService, ServiceConfig
 from network.server_cli import (
     EXIT_BAD_ARGUMENTS,
@@ -61,7 +62,7 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
 
     oracle = Oracle.create(oracle_config, service_config.answerer_id)
     effective = oracle_config.world.env_state_dir / "oracle_config.toml"
-    effective.write_text(settings.to_toml(oracle_config))  # oracle-server --config reads it back
+    save_text(effective, settings.to_toml(oracle_config))  # oracle-server --config reads it back
     try:
         with zenoh.open(zenoh_config(service_config.mode, service_config.listen, service_config.connect)) as session:
             service = AnswererService(oracle, service_config)

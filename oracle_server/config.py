@@ -27,6 +27,11 @@ class OracleConfig:
     """Comma-separated types it answers; the others get unsupported_type (people may answer them elsewhere)."""
     rating_window: int = 10_000
     """Returns the rating bins follow (calibration first, then queried segments); 0: fixed bins."""
+    max_query_steps: int = 100_000
+    """Most simulated steps one query may cost (items x steps x policies: a replay is one policy, a
+    demonstration one per expert plus random behaviour for the teacher's mistakes, a correction both);
+    costlier queries get query_too_costly before any work. 256 comparisons of 50-step pairs cost
+    25,600; 100 demonstrations of 1,000 steps from 3 experts, 400,000 (~50 s of both workers)."""
 
     @property
     def env_id(self) -> str:

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import logging
 import threading
+import zipfile
 from collections import Counter
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from common.files import save_npz
+from common.files import quarantine, save_npz
 from ground_truth.calibration import ReturnWindow
 from ground_truth.world import World
 from oracle_server.config import OracleConfig
@@ -45,7 +46,7 @@ from protocol import (
     Segment,
 )
 from protocol.errors import AnswerError
-from protocol.kinds import QUERY_TYPES
+from protocol.kinds import KINDS, QUERY_TYPES, Asked, asked_items
 from simulation.simulators import Rollout
 
 log = logging.getLogger(__name__)
@@ -78,8 +79,7 @@ class Oracle:
         if world.fresh_calibration:  # a window kept on top of another calibration set is stale
             self._window_path.unlink(missing_ok=True)
         elif self._window_path.is_file():
-            with np.load(self._window_path, allow_pickle=False) as data:
-                self.window.restore_online(data["returns"], int(data["online_count"]))
+            self._restore_window()
         info = world.info
         # Demonstration noise scales and bounds come from the calibration steps.
         self._obs_std = calibration.observations.std(axis=0)
@@ -119,6 +119,13 @@ class Oracle:
         handler = HANDLERS.get(query.feedback_type)
         if handler is None or not isinstance(query, QUERY_TYPES[query.feedback_type]):
             raise AnswerError(ErrorCode.UNSUPPORTED_TYPE, f"not a query: {type(query).__name__}")
+        cost = simulated_steps(query, len(self.world.info.expert_names))
+        if cost > self.config.max_query_steps:
+            raise AnswerError(
+                ErrorCode.QUERY_TOO_COSTLY,
+                f"this query would simulate {cost:,} steps (items x steps x policies); this oracle's cap is "
+                f"{self.config.max_query_steps:,} (--max-query-steps): split it into smaller queries",
+            )
         reply = handler(self, query)  # an ItemError is an AnswerError: its message names the item
         with self._counts_lock:
             self.counts[query.feedback_type.value] += 1
@@ -259,10 +266,13 @@ class Oracle:
 
     def observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None) -> None:
         """Let the rating bins (``values``: the teacher's value of each segment) and the world's
-        k-means buffer follow the segments the oracle was asked about."""
+        k-means buffer follow the segments the oracle was asked about: the plausible ones only, so
+        that no asker's segment can move what every other asker is answered from."""
+        keep = self.world.plausible(segments, rewards)
         if values is not None:
-            self.window.add(values)
-        self.world.observe(segments, rewards)
+            self.window.add([v for v, k in zip(values, keep, strict=True) if k])
+        self.world.observe([s for s, k in zip(segments, keep, strict=True) if k],
+                           [r for r, k in zip(rewards, keep, strict=True) if k])  # fmt: skip
 
     def _with_mistakes(self, rollouts: list[Rollout], horizon: int, rng: np.random.Generator) -> list[Rollout]:
         mistaken = [self.teacher.mistake(rng) for _ in rollouts]
@@ -281,14 +291,15 @@ class Oracle:
 
     def status(self) -> dict[str, object]:
         """Numbers for the status key."""
-        bins = self.window.bins()
+        bins, values = self.window.bins(), self.window.values()
         with self._counts_lock:
             counts = dict(self.counts)
         return {
             **self.world.status(),
-            "rating_window": len(self.window.values()),
+            "rating_window": len(values),
             "rating_online_returns": self.window.online_count,
             "rating_edges": [float(e) for e in bins.edges],
+            "rating_window_extremes": [float(v) for v in (values.min(), values.max())],
             "beta": self.config.teacher.beta,
             "teacher_seed": self.config.teacher.seed,
             "answered": counts,
@@ -306,7 +317,43 @@ class Oracle:
         self.world.close()
 
     def _save_window(self) -> None:
-        save_npz(self._window_path, returns=self.window.values(), online_count=self.window.online_count)
+        low, high = self.window.range
+        save_npz(self._window_path, returns=self.window.values(), online_count=self.window.online_count,
+                 low=low, high=high)  # fmt: skip
+
+    def _restore_window(self) -> None:
+        """Resume the persisted rating window, or quarantine it (logged) when it fails validation."""
+        try:
+            with np.load(self._window_path, allow_pickle=False) as data:
+                returns, count = data["returns"], int(data["online_count"])
+                low = float(data["low"]) if "low" in data else float(returns.min())  # saved before the range was
+                high = float(data["high"]) if "high" in data else float(returns.max())
+            self.window.restore_online(returns, count, low, high, self.world.plausibility.largest_return)
+        except (
+            OSError,
+            ValueError,
+            KeyError,
+            EOFError,
+            zipfile.BadZipFile,
+        ) as error:  # InvalidWindowState: a ValueError
+            quarantine(self._window_path, f"{type(error).__name__}: {error}")
+
+
+def simulated_steps(query: Query, n_experts: int) -> int:
+    """What answering ``query`` costs in simulated steps, known before any work: the steps asked
+    about (segments, both segments of pairs, or starts x horizon) times the policies run on them
+    (the replay; for demonstrations every expert and random behaviour instead; corrections both)."""
+    kind = KINDS[query.feedback_type]
+    items = asked_items(query)
+    if kind.asked is Asked.START:
+        steps = len(items) * cast(DemonstrationQuery, query).horizon
+    elif kind.asked is Asked.PAIR:
+        steps = sum(len(a) + len(b) for a, b in cast(Sequence[tuple[Segment, Segment]], items))
+    else:
+        steps = sum(len(segment) for segment in cast(Sequence[Segment], items))
+    if not kind.acting:
+        return steps
+    return steps * (n_experts + 1 + (kind.asked is not Asked.START))
 
 
 HANDLERS: dict[FeedbackType, Callable[[Oracle, Any], Reply]] = {

@@ -23,6 +23,16 @@ class ErrorCode(StrEnum):
     SEGMENT_DOES_NOT_REPLAY = "segment_does_not_replay"
     """Restoring a segment's start state and replaying its actions did not reproduce its
     observations (or the state could not be restored at all)."""
+    ACTION_OUT_OF_RANGE = "action_out_of_range"
+    """A segment's action is one the environment's action space does not hold (continuous: outside
+    ``[low, high]``; discrete: not an index). Checked before the segment touches any state."""
+    IMPLAUSIBLE_STATE = "implausible_state"
+    """A start state restores but holds what the environment never produces: an applied external
+    force, a control outside the actuators' range, a toggled constraint, a counter out of range
+    (``docs/protocol.md`` § 5.3 lists the checks per backend)."""
+    QUERY_TOO_COSTLY = "query_too_costly"
+    """The query's simulation cost (items x steps x policies) is over the answerer's per-query cap;
+    split it (the message gives the cost and the cap)."""
     NO_EXPERT_AVAILABLE = "no_expert_available"
     """Demonstrations and corrections need expert policies and none are loaded."""
     OVERLOADED = "overloaded"

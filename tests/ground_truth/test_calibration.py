@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ground_truth.calibration import N_BINS, CalibrationSet, RatingBins, ReturnWindow, build_calibration_set
+from ground_truth.calibration import (
+    N_BINS,
+    CalibrationSet,
+    InvalidWindowState,
+    RatingBins,
+    ReturnWindow,
+    build_calibration_set,
+)
 from ground_truth.pool import Trajectory
 from simulation.segments import discounted_return
 
@@ -67,11 +74,13 @@ def test_fewer_than_two_calibration_returns_are_refused() -> None:
         _window(np.array([1.0]), window=10)
 
 
-def test_bins_carry_the_skip_threshold_of_their_returns() -> None:
+def test_bins_carry_the_skip_threshold_of_their_returns_clipped_to_their_range() -> None:
     window = ReturnWindow(np.arange(10.0), 100, lambda v: float(np.median(v)))
     assert window.bins().skip_threshold == pytest.approx(4.5)
     window.add([100.0] * 10)
-    assert window.bins().skip_threshold == pytest.approx(np.median([*range(10), *[100.0] * 10]))
+    high = window.bins().high  # 9 + 10 % of the width: ten returns in a window of 100
+    assert high == pytest.approx(9.9)
+    assert window.bins().skip_threshold == pytest.approx(np.median([*range(10), *[high] * 10]))
 
 
 # --- the window the bins follow --------------------------------------------------------------
@@ -93,7 +102,9 @@ def test_bins_move_gradually_while_the_window_still_holds_calibration_returns() 
     window = _window(np.linspace(0.0, 10.0, 100), window=100)
     window.add([40.0] * 10)
     bins = window.bins()
-    assert bins.high == pytest.approx(40.0)
+    # Ten returns in a window of 100 widen the range by at most 10 % of its width (WIDENING 1).
+    assert bins.high == pytest.approx(11.0)
+    assert bins.rating(40.0) == 10
     values = window.values()
     # Ten calibration returns were displaced, drawn at random (calibration returns are ordered by
     # source, so displacing a tail first would bias the bins towards the other sources).
@@ -109,7 +120,7 @@ def test_window_zero_keeps_the_calibration_bins() -> None:
     assert np.array_equal(window.bins().edges, edges)
     assert window.online_count == 0
     assert len(window.values()) == 50
-    window.restore_online(np.array([1e6, 2e6]), 2)  # a persisted window does not unfix them either
+    window.restore_online(np.array([1e6, 2e6]), 2, 1e6, 2e6, 1e9)  # a persisted window does not unfix them either
     assert np.array_equal(window.bins().edges, edges)
 
 
@@ -134,7 +145,7 @@ def test_restore_online_resumes_a_persisted_window() -> None:
     original = _window(np.linspace(0.0, 10.0, 20), window=30)
     original.add([15.0, 25.0, 35.0])
     resumed = _window(np.linspace(0.0, 10.0, 20), window=30)
-    resumed.restore_online(original.values(), original.online_count)
+    resumed.restore_online(original.values(), original.online_count, *original.range, largest=1e3)
     assert np.array_equal(resumed.values(), original.values())
     assert np.array_equal(resumed.bins().edges, original.bins().edges)
     assert resumed.online_count == 3
@@ -240,3 +251,65 @@ def test_calibration_set_save_load_round_trip(calibration: CalibrationSet, tmp_p
     assert loaded.gamma == calibration.gamma
     assert loaded.fingerprint == calibration.fingerprint
     assert len(loaded) == len(calibration)
+
+
+# --- a shared window no asker can stretch ------------------------------------------------------
+
+
+def _walker_like_returns(n: int, seed: int = 0) -> np.ndarray:
+    """Returns of random behaviour, checkpoints and experts, as a Walker2d calibration set has."""
+    rng = np.random.default_rng(seed)
+    parts = [
+        rng.uniform(-8.0, 20.0, n // 3),
+        rng.uniform(20.0, 200.0, n // 3),
+        rng.uniform(200.0, 267.0, n - 2 * (n // 3)),
+    ]
+    return np.concatenate(parts)
+
+
+@pytest.mark.parametrize("extreme", [1e6, -1e6, 3e38, -3e38])
+def test_a_hundred_extreme_returns_move_no_reference_rating_by_more_than_one_bin(extreme: float) -> None:
+    window = _window(_walker_like_returns(10_000), window=10_000)
+    references = [0.0, 10.0, 120.0, 200.0, 260.0]  # random, checkpoints, expert
+    before = [window.bins().rating(r) for r in references]
+    for batch in (1, 1, 8, 10, 30, 50):  # 100 in all, alone and in batches
+        window.add([extreme] * batch)
+    bins = window.bins()
+    after = [bins.rating(r) for r in references]
+    assert np.isfinite(bins.edges).all() and np.isfinite(bins.std)
+    assert max(abs(a - b) for a, b in zip(before, after, strict=True)) <= 1, (before, after, bins.edges)
+    assert bins.rating(extreme) == (10 if extreme > 0 else 1)
+
+
+def test_non_finite_returns_never_enter_the_window() -> None:
+    window = _window(np.linspace(0.0, 10.0, 50), window=50)
+    window.add([float("nan"), float("inf"), -float("inf")])
+    assert window.online_count == 0 and np.isfinite(window.values()).all()
+
+
+def test_ordinary_returns_give_the_papers_bins_exactly() -> None:
+    """Within the range, or widening slowly, the edges are the window's minimum and maximum."""
+    window = _window(_walker_like_returns(1000), window=1000)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        window.add(list(rng.uniform(-5.0, 275.0, 16)))  # an agent a little past the experts
+        values = window.values()
+        assert np.array_equal(window.bins().edges, np.linspace(values.min(), values.max(), 11))
+
+
+@pytest.mark.parametrize(
+    ("returns", "count", "low", "high", "match"),
+    [
+        (np.array([1.0, np.nan]), 1, 1.0, 1.0, "non-finite"),
+        (np.array([1.0, 5e9]), 1, 1.0, 5e9, "plausible"),
+        (np.array([1.0, 2.0]), -3, 1.0, 2.0, "online count"),
+        (np.array([1.0, 2.0]), 1, 0.0, 2.0, "range"),
+        (np.ones(40), 1, 1.0, 1.0, "window holds"),
+    ],
+)
+def test_a_persisted_window_that_cannot_be_ours_is_refused(
+    returns: np.ndarray, count: int, low: float, high: float, match: str
+) -> None:
+    window = _window(np.linspace(0.0, 10.0, 20), window=30)
+    with pytest.raises(InvalidWindowState, match=match):
+        window.restore_online(returns, count, low, high, largest=1e6)

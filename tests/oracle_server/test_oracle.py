@@ -268,7 +268,7 @@ def test_a_correction_is_the_best_expert_behaviour_over_the_segments_own_length(
     long_one = next(s for s in candidates if len(s) == 50)
     starts = [s.start for s in candidates]
     experts = range(len(oracle.world.info.expert_names))
-    rollouts = [oracle.world.pool.expert_rollouts(e, starts, 50).result() for e in experts]
+    rollouts = [oracle.world.pool.expert_rollouts(e, starts, 50)() for e in experts]
     case = None
     for i, segment in enumerate(candidates):
         for length in range(5, len(segment) + 1, 5):

@@ -16,6 +16,7 @@ from protocol.errors import AnswerError
 from simulation.registry import HIGHWAY_ENV_IDS
 from simulation.segments import random_segments
 from simulation.simulators import (
+    ActionOutOfRange,
     HighwaySimulator,
     ReplayMismatch,
     RestoreError,
@@ -75,7 +76,7 @@ def test_replay_refuses_continuous_or_foreign_actions() -> None:
     with pytest.raises(ReplayMismatch, match="takes Discrete"):
         replay(sim, continuous, rtol=0.0, atol=0.0)
     foreign = Segment(segment.observations, np.full(len(segment), 7, np.int64), segment.start)
-    with pytest.raises(ReplayMismatch, match="outside Discrete"):
+    with pytest.raises(ActionOutOfRange, match="action 0 is 7; Discrete"):
         replay(sim, foreign, rtol=0.0, atol=0.0)
 
 
