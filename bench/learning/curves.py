@@ -6,8 +6,8 @@ import csv
 import math
 from pathlib import Path
 
-KEPT_COLUMNS = ("rollout/ep_rew_mean", "reward/version")
-KEPT_PREFIXES = ("reward/corr_", "feedback/")
+KEPT_COLUMNS = ("rollout/ep_rew_mean", "rollout/learned_ep_rew_mean", "reward/version")
+KEPT_PREFIXES = ("reward/corr_", "reward/quality_", "feedback/")
 
 
 def downsampled_progress(log_dir: Path, points: int = 50) -> dict[str, list[float | None]]:

@@ -7,6 +7,7 @@ the feedback process, and the agent scores its steps with whatever model arrived
 
 from __future__ import annotations
 
+import statistics
 import time
 
 from gymnasium import spaces
@@ -115,6 +116,8 @@ class FeedbackCallback(BaseCallback):
             self.logger.record(f"reward/corr_{name}", value)
         for name, value in stats.quality.items():
             self.logger.record(f"reward/quality_{name}", value)
+        if self.reward_env is not None and self.reward_env.learned_returns:
+            self.logger.record("rollout/learned_ep_rew_mean", statistics.fmean(self.reward_env.learned_returns))
         scoring = self.reward_env.reward_seconds if self.reward_env is not None else 0.0
         self.logger.record("learner/reward_scoring_s", scoring)
         self.logger.record("learner/relabel_s", self.relabel_s)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -139,7 +140,13 @@ class LearnedRewardVecEnv(VecEnvWrapper):
 
     Attributes:
         reward_seconds: time spent scoring (the learner's own overhead on the step path).
+        learned_returns: undiscounted returns under the learned reward (as scored at each step) of
+            the last ``RETURN_MEMORY`` episodes: beside the true return, it tells a policy that
+            exploits the learned reward (learned up, true down) from one that stops learning.
     """
+
+    RETURN_MEMORY = 100
+    """Episodes in ``learned_returns`` (SB3's own ``ep_rew_mean`` is over 100 too)."""
 
     def __init__(self, venv: VecEnv, joint_reward: JointReward) -> None:
         super().__init__(venv)
@@ -147,6 +154,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self._obs: Any = None
         self._actions: np.ndarray | None = None
         self.reward_seconds = 0.0
+        self._episode_returns = np.zeros(venv.num_envs)
+        self.learned_returns: deque[float] = deque(maxlen=self.RETURN_MEMORY)
 
     def reset(self) -> Any:
         self._obs = self.venv.reset()
@@ -164,5 +173,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.reward_seconds += time.perf_counter() - started
         for info, true_reward in zip(infos, true_rewards, strict=True):
             info["true_reward"] = float(true_reward)
+        self._episode_returns += rewards
+        for i in np.flatnonzero(dones):
+            self.learned_returns.append(float(self._episode_returns[i]))
+            self._episode_returns[i] = 0.0
         self._obs = obs  # after a done, the reset observation: the next action is taken there
         return obs, rewards, dones, infos

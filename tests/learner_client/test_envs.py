@@ -273,9 +273,13 @@ def test_learned_reward_scores_the_pair_the_agent_acted_on(hopper_venvs: tuple[D
     np.testing.assert_array_equal(obs, twin.reset())
     actions_space = gym.spaces.Box(-1.0, 1.0, (2, 3), np.float32, seed=0)
     dones_seen = 0
+    running, finished = np.zeros(2), []
     for _ in range(120):
         actions = actions_space.sample()
         next_obs, rewards, dones, infos = env.step(actions)
+        running += rewards
+        finished.extend(float(running[i]) for i in np.flatnonzero(dones))
+        running[dones] = 0.0
         twin_obs, true_rewards, twin_dones, _ = twin.step(actions)
         assert isinstance(obs, np.ndarray) and isinstance(next_obs, np.ndarray)
         np.testing.assert_allclose(rewards, obs[:, 0] + 0.5 * actions[:, 1], rtol=1e-5, atol=1e-5)
@@ -288,6 +292,7 @@ def test_learned_reward_scores_the_pair_the_agent_acted_on(hopper_venvs: tuple[D
         obs = next_obs
     assert dones_seen >= 3, "no auto-reset happened: take more steps"
     assert env.reward_seconds > 0.0
+    np.testing.assert_allclose(list(env.learned_returns), finished)  # each episode's learned return
 
 
 def test_learned_reward_is_zero_before_any_model(hopper_venvs: tuple[DummyVecEnv, DummyVecEnv]) -> None:
