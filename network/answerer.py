@@ -260,7 +260,9 @@ class AnswererService:
                 started_at=self.started_at,
                 details={**self.answerer.status(), **self.stats.summary(), "pending": self._pending},
             )
-            query.reply(query.key_expr, encode(status), encoding=MSGPACK)
+            # On its own key, never the asker's (a wildcard): Zenoh consolidates replies by key, so
+            # a wildcard get over several answerers would keep one of them.
+            query.reply(self.keys.status(self.env_id, self.config.answerer_id), encode(status), encoding=MSGPACK)
 
     # --- answering (pool threads) ---------------------------------------------------------------
 
@@ -290,6 +292,7 @@ class AnswererService:
             released = True
             self._send(
                 query,
+                feedback_type,
                 data,
                 # Diagnostics for askers (docs/protocol.md § 1): where the server's time went.
                 answer_s=answered - answer_started,
@@ -353,12 +356,18 @@ class AnswererService:
                 self._published.popitem(last=False)
             return True
 
-    def _send(self, query: zenoh.Query, data: bytes, **timings: float) -> None:
+    def _own_key(self, feedback_type: FeedbackType) -> str:
+        """Where replies about ``feedback_type`` go: this answerer's own query key, not the asker's
+        key expression (with a wildcard in it, replies of several answerers would share one key
+        and Zenoh's default consolidation would drop all but one)."""
+        return self.keys.query(self.env_id, feedback_type, self.config.answerer_id)
+
+    def _send(self, query: zenoh.Query, feedback_type: FeedbackType, data: bytes, **timings: float) -> None:
         """Send the final reply. An asker that gave up (a person took longer than its timeout) does
         not lose the answer: it is published on ``feedback/<type>`` all the same."""
         try:
             attachment = ";".join(f"{name}={seconds:.9f}" for name, seconds in timings.items()).encode()
-            query.reply(query.key_expr, data, encoding=MSGPACK, attachment=attachment)
+            query.reply(self._own_key(feedback_type), data, encoding=MSGPACK, attachment=attachment)
         except Exception:  # a query past its timeout: the publication still carries the answer
             log.warning("could not send a reply (the asker may have timed out); it is still published", exc_info=True)
         finally:
@@ -399,7 +408,7 @@ class AnswererService:
         error = ErrorReply(query_id=_valid_id(query_id), answerer=self.config.answerer_id, code=code, message=message)
         self.stats.record(feedback_type, time.perf_counter() - received, code)
         try:
-            query.reply(query.key_expr, encode(error), encoding=MSGPACK)
+            query.reply(self._own_key(feedback_type), encode(error), encoding=MSGPACK)
         except Exception:  # the asker may be gone; nothing else to do
             log.warning("could not send a %s error reply", code.value, exc_info=True)
         finally:
