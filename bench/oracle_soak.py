@@ -309,11 +309,18 @@ def main() -> int:
             },
         }
     finally:
-        processes.stop(server)
+        stopping = time.monotonic()
+        try:
+            processes.stop(server)
+            shutdown = f"exit 0 in {time.monotonic() - stopping:.1f} s after SIGTERM"
+        except processes.ServerDidNotStop as error:
+            shutdown = str(error)
+    result["shutdown"] = shutdown
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
-    return 0 if not tally.counts.get("wrong") and not tally.counts.get("lost") else 1
+    clean = not tally.counts.get("wrong") and not tally.counts.get("lost") and shutdown.startswith("exit 0")
+    return 0 if clean else 1
 
 
 if __name__ == "__main__":

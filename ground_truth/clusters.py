@@ -146,6 +146,7 @@ class StateActionClusters:
         self._min_update = min_update
         self._state_lock = threading.Lock()  # buffer and k-means: the updating thread vs. save()
         self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
         self._model: ClusterModel
         self._size = self._seen = self._new_since_fit = 0
         self._raw = np.empty((0, 0))
@@ -198,7 +199,13 @@ class StateActionClusters:
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop the thread after the steps already handed to it, and persist."""
+        """Stop the thread after the steps already handed to it, and persist.
+
+        The steps still queued go into the buffer without k-means work (no re-fit, no incremental
+        update): draining a backlog of up to 1,024 batches with their re-fits took minutes after a
+        heavy load, and SIGTERM waited for it. They are clustered at the next re-fit after a restart.
+        """
+        self._stopping.set()
         if self._thread is not None:
             self._incoming.put(None)
             self._thread.join()
@@ -251,6 +258,8 @@ class StateActionClusters:
     def _update(self, raw: np.ndarray, rewards: np.ndarray) -> None:
         self._append(raw, rewards)
         self._new_since_fit += len(raw)
+        if self._stopping.is_set():  # buffered only (see stop)
+            return
         if self._new_since_fit >= self._refit_every:
             self._refit(initial=False)
             return

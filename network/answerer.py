@@ -13,6 +13,7 @@ close the session, stop the workers.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import sys
 import threading
@@ -27,6 +28,7 @@ import numpy as np
 import zenoh
 
 from common import work
+from network.memory import AnswerMemory
 from network.zenoh_config import MSGPACK
 from protocol import (
     DEFAULT_NAMESPACE,
@@ -169,6 +171,8 @@ class AnswererService:
         self._pending_lock = threading.Lock()
         self._entities: list[Any] = []
         self._publishers: dict[FeedbackType, zenoh.Publisher] = {}
+        self.memory: AnswerMemory[tuple[Reply, float]] = AnswerMemory()
+        """Replies by query: the same query sent again gets the same reply (``network.memory``)."""
         # Replies published lately: a query sent again (its asker lost the reply) gets the same
         # reply again, which is not published twice.
         self._published: OrderedDict[tuple[str, str, bytes], None] = OrderedDict()
@@ -258,11 +262,20 @@ class AnswererService:
                 env_id=self.env_id,
                 feedback_types=self.answerer.feedback_types,
                 started_at=self.started_at,
-                details={**self.answerer.status(), **self.stats.summary(), "pending": self._pending},
+                details={
+                    **self.answerer.status(),
+                    **self.stats.summary(),
+                    "pending": self._pending,
+                    "answers_remembered": self.memory.remembered,
+                },
             )
             # On its own key, never the asker's (a wildcard): Zenoh consolidates replies by key, so
             # a wildcard get over several answerers would keep one of them.
-            query.reply(self.keys.status(self.env_id, self.config.answerer_id), encode(status), encoding=MSGPACK)
+            key = self.keys.status(self.env_id, self.config.answerer_id)
+            if _parameter(query, "format") == "json":  # for generic Zenoh tools (z_get) and dashboards
+                query.reply(key, status_json(status), encoding=zenoh.Encoding.APPLICATION_JSON)
+            else:
+                query.reply(key, encode(status), encoding=MSGPACK)
 
     # --- answering (pool threads) ---------------------------------------------------------------
 
@@ -282,9 +295,11 @@ class AnswererService:
                 )
             asked = cast(Query, message)
             answer_started = time.perf_counter()
+            remembered = self.memory.key(feedback_type.value, asked.query_id, payload)
             with work.job(asker, asked.query_id):  # its queued simulation is dropped when it ends
-                reply, data, answered = self._answer(asked)
+                (reply, encode_s), data = self.memory.answer(remembered, lambda: self._answer(asked))
             encoded = time.perf_counter()
+            answered = max(answer_started, encoded - encode_s)  # a remembered reply: no encoding now
             latency = encoded - received
             self.stats.record(feedback_type, latency, None)
             # Free the slot before the asker can see the reply, so its next query finds it free.
@@ -323,8 +338,8 @@ class AnswererService:
         )
         self._publish(feedback_type, record)
 
-    def _answer(self, query: Query) -> tuple[Reply, bytes, float]:
-        """The answerer's reply, its encoding, and when the answer (before encoding) was ready.
+    def _answer(self, query: Query) -> tuple[tuple[Reply, float], bytes]:
+        """The answerer's reply with the seconds its encoding took, and the encoding.
 
         Only an ``AnswerError`` the answerer raises is the asker's fault. Any other failure, a
         protocol one included (a reply that does not validate or encode because the answerer's own
@@ -334,7 +349,8 @@ class AnswererService:
         try:
             reply = self.answerer.answer(query)
             answered = time.perf_counter()
-            return reply, encode(reply), answered
+            data = encode(reply)
+            return (reply, time.perf_counter() - answered), data
         except AnswerError:
             raise
         except Exception as error:
@@ -432,14 +448,32 @@ class _Internal(Exception):
         self.cause = cause
 
 
+def _parameter(query: zenoh.Query, name: str) -> str | None:
+    """A parameter of the query's selector (``key?name=value``), if given."""
+    try:
+        value = query.parameters.get(name)
+    except Exception:  # a selector Zenoh accepted but whose parameters do not parse
+        return None
+    return value[:MAX_STRING_LENGTH] if value else None
+
+
 def asker_of(query: zenoh.Query) -> str:
     """Who asked: the ``asker`` parameter of the query's selector (``rlhf/query/...?asker=<id>``,
-    ``docs/protocol.md`` § 2), or ``common.work.ANONYMOUS``. Fair shares are per asker."""
-    try:
-        named = query.parameters.get("asker")
-    except Exception:  # a selector Zenoh accepted but whose parameters do not parse
-        return work.ANONYMOUS
-    return named[:MAX_STRING_LENGTH] if named else work.ANONYMOUS
+    ``docs/protocol.md`` § 1), or ``common.work.ANONYMOUS``. Fair shares are per asker."""
+    return _parameter(query, "asker") or work.ANONYMOUS
+
+
+def status_json(status: AnswererStatus) -> bytes:
+    """The status as UTF-8 JSON (``?format=json``), the same fields as the msgpack message."""
+    fields = {
+        "kind": "status",
+        "answerer": status.answerer,
+        "env_id": status.env_id,
+        "feedback_types": [t.value for t in status.feedback_types],
+        "started_at": status.started_at,
+        "details": status.details,
+    }
+    return json.dumps(fields, default=float).encode()
 
 
 def _valid_id(query_id: str | None) -> str:

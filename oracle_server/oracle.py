@@ -193,7 +193,7 @@ class Oracle:
         for i, candidate in enumerate(candidates):
             if mistaken[i]:
                 corrections.append(Correction(segment=randoms[i].truncated(lengths[i]).to_segment()))
-            elif noisy_corrected[i] > noisy_original[i]:
+            elif self.teacher.improves(noisy_corrected[i], noisy_original[i], bins.std):
                 corrections.append(Correction(segment=candidate.to_segment()))
             else:
                 corrections.append(Correction(segment=None))
@@ -300,6 +300,9 @@ class Oracle:
             "rating_online_returns": self.window.online_count,
             "rating_edges": [float(e) for e in bins.edges],
             "rating_window_extremes": [float(v) for v in (values.min(), values.max())],
+            "rating_std": bins.std,
+            "equal_fraction": self.config.teacher.equal_fraction,
+            "max_query_steps": self.config.max_query_steps,
             "beta": self.config.teacher.beta,
             "teacher_seed": self.config.teacher.seed,
             "answered": counts,

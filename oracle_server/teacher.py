@@ -151,6 +151,13 @@ class Teacher:
             choice = Preference.SECOND if choice is Preference.FIRST else Preference.FIRST
         return choice
 
+    def improves(self, candidate: float, original: float, scale: float) -> bool:
+        """Whether a correction's (perturbed) value beats the original's: by at least
+        ``equal_fraction * scale``, the margin below which a comparison of the two says "equal".
+        Without the margin, ties were decided by floating-point noise: an expert's own behaviour
+        came back as a "correction" of itself, better by 2e-5 on a return std of ~90."""
+        return candidate - original >= max(self.config.equal_fraction * scale, 0.0) and candidate > original
+
     def skip(self, value: float, threshold: float | None) -> bool:
         return threshold is not None and value < threshold
 

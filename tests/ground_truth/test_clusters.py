@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -326,3 +327,23 @@ def test_a_refit_persists_the_new_model(tmp_path: Path) -> None:
             assert int(data["version"]) == clusters.model.version
     finally:
         clusters.stop()
+
+
+def test_stop_buffers_a_backlog_without_clustering_it_and_persists(tmp_path: Path) -> None:
+    """Issue 19, point 5: SIGTERM after a heavy load waited while the thread re-fitted its way
+    through up to 1,024 queued batches."""
+    observations, actions, rewards = _blobs(2000, seed=1)
+    clusters = StateActionClusters(observations, actions, rewards, n_clusters=200, buffer_size=500_000,
+                                   refit_every=2000, seed=0, path=tmp_path / "clusters.npz")  # fmt: skip
+    for i in range(400):  # not started yet: 400 batches of 1,000 steps wait, a re-fit due every 2
+        clusters.add(*_blobs(1000, seed=10 + i))
+    refits, version = clusters.refits, clusters.model.version
+    clusters.start()
+    started = time.perf_counter()
+    clusters.stop()
+    assert time.perf_counter() - started < 10.0
+    assert clusters.buffered == 2000 + 400 * 1000  # nothing lost
+    assert clusters.refits - refits <= 2 and clusters.model.version - version <= 2
+    resumed = StateActionClusters(observations, actions, rewards, n_clusters=200, buffer_size=500_000,
+                                  refit_every=2000, seed=0, path=tmp_path / "clusters.npz")  # fmt: skip
+    assert resumed.buffered == clusters.buffered

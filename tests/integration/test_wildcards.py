@@ -4,6 +4,7 @@ and a wildcard over a query's type chunk reached one of the six queryables."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import zenoh
@@ -11,7 +12,7 @@ import zenoh
 import protocol as p
 from network.zenoh_config import MSGPACK, zenoh_config
 from tests.support import TEST_ENV
-from tests.support.servers import running_server
+from tests.support.servers import ServerProcess, running_server
 
 
 def test_a_wildcard_get_hears_every_answerer_each_on_its_own_key(
@@ -40,3 +41,16 @@ def test_a_wildcard_get_hears_every_answerer_each_on_its_own_key(
             assert isinstance(by_key[keys.query(TEST_ENV, p.FeedbackType.RATING, "a1")], p.RatingReply)
             others = [m for k, m in by_key.items() if not k.endswith("/rating/a1")]
             assert all(isinstance(m, p.ErrorReply) and m.code is p.ErrorCode.UNSUPPORTED_TYPE for m in others)
+
+
+def test_the_status_reads_as_json_for_generic_zenoh_tools(oracle: ServerProcess, session: zenoh.Session) -> None:
+    """Issue 19, point 6: ``z_get`` crashed on the msgpack status ("not an UTF8 error")."""
+    key = p.Keys().status(TEST_ENV, oracle.answerer_id)
+    replies = list(session.get(f"{key}?format=json", timeout=10))
+    assert replies and replies[0].ok is not None
+    assert str(replies[0].ok.encoding).startswith("application/json")
+    status = json.loads(replies[0].ok.payload.to_bytes().decode("utf-8"))
+    assert status["answerer"] == oracle.answerer_id and status["env_id"] == TEST_ENV
+    assert len(status["details"]["rating_edges"]) == 11 and "workers_alive" in status["details"]
+    plain = p.decode(next(iter(session.get(key, timeout=10))).ok.payload.to_bytes())  # type: ignore[union-attr]
+    assert isinstance(plain, p.AnswererStatus)  # msgpack stays the default

@@ -269,6 +269,7 @@ def test_a_correction_is_the_best_expert_behaviour_over_the_segments_own_length(
     starts = [s.start for s in candidates]
     experts = range(len(oracle.world.info.expert_names))
     rollouts = [oracle.world.pool.expert_rollouts(e, starts, 50)() for e in experts]
+    margin = oracle.config.teacher.equal_fraction * oracle.window.bins().std  # what a correction must beat
     case = None
     for i, segment in enumerate(candidates):
         for length in range(5, len(segment) + 1, 5):
@@ -276,7 +277,7 @@ def test_a_correction_is_the_best_expert_behaviour_over_the_segments_own_length(
             over_length = [discounted_return(r[i].rewards[:length], gamma) for r in rollouts]
             chosen = int(np.argmax(over_50))
             original = true_return(sim, truncated(segment, length), gamma)
-            if max(over_length) - over_length[chosen] > 0.5 and original < over_length[chosen] - 0.5:
+            if max(over_length) - over_length[chosen] > 0.5 and original < over_length[chosen] - 0.5 - margin:
                 case = (truncated(segment, length), max(over_length))
                 break
         if case:

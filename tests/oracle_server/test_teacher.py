@@ -333,3 +333,14 @@ def test_boundary_configs_are_accepted() -> None:
     config = TeacherConfig(beta=0.0, equal_fraction=0.0, rationality=1e-3, myopia=1.0, mistake_prob=1.0)
     assert config.mistake_prob == 1.0
     TeacherConfig(equal_fraction=0.99, myopia=1e-3, mistake_prob=0.0, skip_quantile=0.99)
+
+
+def test_a_correction_must_beat_the_original_by_the_equal_margin_not_by_float_noise() -> None:
+    """Issue 19, point 4: corrections of the oracle's own behaviour came back "better" by 2.2e-5."""
+    teacher = Teacher(TeacherConfig(), gamma=0.99)
+    std = 90.0
+    assert not teacher.improves(250.000022, 250.0, std)  # a tie in floating point
+    assert not teacher.improves(258.0, 250.0, std)  # within 10 % of the std: a comparison says equal
+    assert teacher.improves(260.0, 250.0, std)
+    assert not teacher.improves(240.0, 250.0, std)
+    assert Teacher(TeacherConfig(equal_fraction=0.0), gamma=0.99).improves(250.000022, 250.0, std)
