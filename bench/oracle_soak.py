@@ -207,6 +207,19 @@ def worker_pids(server_pid: int) -> list[int]:
     return pids
 
 
+def expert_segments(session: zenoh.Session, env_id: str, randoms: list[p.Segment]) -> list[p.Segment]:
+    """The experts' 50-step behaviour from the random segments' starts (asked in queries under the cap)."""
+    found: list[p.Segment] = []
+    for first in range(0, len(randoms), 50):
+        starts = tuple(s.start for s in randoms[first : first + 50])
+        reply, _ = ask(
+            session, env_id, "driver", p.DemonstrationQuery(f"experts-{first}", env_id, starts=starts, horizon=50)
+        )
+        assert isinstance(reply, p.DemonstrationReply), reply
+        found.extend(d for d in reply.demonstrations if d is not None and len(d) >= 10)
+    return found
+
+
 def status(session: zenoh.Session, env_id: str) -> dict[str, object]:
     replies = list(session.get(p.Keys().status(env_id, ANSWERER), timeout=10))
     message = p.decode(replies[0].ok.payload.to_bytes())  # type: ignore[union-attr]
@@ -248,18 +261,16 @@ def main() -> int:
     try:
         processes.wait_until_answering(endpoint, args.env, answerer_id=ANSWERER, process=server, timeout_s=900)
         keep_calibration(args.cache_dir, state, args.env)
-        pool = random_segments(args.env, 400, 50, seed=0)
-        hostile = hostile_queries(args.env, pool)
+        randoms = random_segments(args.env, 200, 50, seed=0)
+        hostile = hostile_queries(args.env, randoms)
         tally = Tally()
         with zenoh.open(zenoh_config("peer", connect=[endpoint])) as session:
-            demos, _ = ask(
-                session,
-                args.env,
-                "driver",
-                p.DemonstrationQuery("refs", args.env, starts=tuple(s.start for s in pool[:8]), horizon=50),
-            )
-            assert isinstance(demos, p.DemonstrationReply)
-            references = [*pool[:8], *(d for d in demos.demonstrations if d is not None)]
+            # Ordinary traffic like the calibration set: random behaviour and the experts' (which
+            # replays at beta 0). Random behaviour alone would displace the whole window over ten
+            # minutes, and the bins would follow it, as the paper's online bins should.
+            experts = expert_segments(session, args.env, randoms)
+            pool = [*randoms, *experts]
+            references = [*randoms[:8], *experts[:8]]
             before_status = status(session, args.env)
             before_ratings = reference_ratings(session, args.env, references, "before")
             stop = threading.Event()

@@ -5,6 +5,7 @@ labelling front-end), then point the learner at it with ``--connect``. ``--rewar
 same agent on the environment's own reward (the baseline; no feedback is asked).
 ``learner-client export --run-dir D --out F`` writes the run's answered queries as a dataset;
 ``learner-client evaluate --run-dir D`` plays the run's final policy on the true reward.
+SIGTERM or Ctrl-C ends a run in order: a checkpoint, the summary, exit code 0; the same command resumes it.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common import settings
+from learner_client.agent.stopping import StoppedEarly, StopRequest
 from learner_client.config import LearnerConfig, RewardSource
 from simulation.registry import spec_of
 
@@ -90,21 +92,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"learner-client: {error}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from learner_client.agent.run import run_learner  # imports torch and SB3: after argument errors
-
-    if config.reward is RewardSource.LEARNED and not config.connect and not config.listen:
-        print("learner-client: give --connect (or --listen) for the answerers, or use --reward true", file=sys.stderr)
-        return 2
-    from learner_client.feedback.process import validate
-
-    try:
-        validate(config)
-    except ValueError as error:
-        print(f"learner-client: {error}", file=sys.stderr)
-        return 2
-    summary = run_learner(config)
-    print(summary.describe())
-    print(f"summary: {config.run_dir / 'summary.json'}; logs (TensorBoard, CSV): {config.run_dir / 'logs'}")
+    with StopRequest().installed() as stop:  # from here on SIGTERM and SIGINT end the run in order
+        try:
+            with stop.interrupting():  # nothing to save yet: a signal ends the command at once
+                from learner_client.agent.run import run_learner  # imports torch and SB3: after argument errors
+                from learner_client.feedback.process import validate
+        except StoppedEarly:
+            print(f"learner-client: stopped by {stop.describe()} before the run started", file=sys.stderr)
+            return 0
+        if config.reward is RewardSource.LEARNED and not config.connect and not config.listen:
+            print("learner-client: give --connect (or --listen) for the answerers, or use --reward true",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        try:
+            validate(config)
+        except ValueError as error:
+            print(f"learner-client: {error}", file=sys.stderr)
+            return 2
+        summary = run_learner(config, stop)
+        print(summary.describe())
+        print(f"summary: {config.run_dir / 'summary.json'}; logs (TensorBoard, CSV): {config.run_dir / 'logs'}")
     return 0
 
 

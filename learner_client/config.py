@@ -23,6 +23,12 @@ true reward gave 382 at 200k steps. A positive shift means being alive is worth 
 is under all ten environments' own rewards; in the others (no termination) it changes nothing."""
 
 
+QUERY_DEADLINE_S = 3600.0
+"""How long an unanswered query is asked again before it fails. Long, so that an oracle's restart
+or outage costs only latency (a failed query's items would be asked anew, about other segments);
+finite, so that queries of an answerer gone for good free their in-flight slots and budget."""
+
+
 class Combination(StrEnum):
     """How the joint reward combines the standardised per-type predictions."""
 
@@ -175,6 +181,9 @@ class LearnerConfig:
     """Queries sent but not yet answered, at most (a person should not face a flood)."""
     query_timeout_s: float = field(default=60.0, metadata=option(flag="--query-timeout"))
     """Seconds to wait for one answer before retrying (raise it for people)."""
+    query_deadline_s: float = field(default=QUERY_DEADLINE_S, metadata=option(flag="--query-deadline"))
+    """Seconds a query is re-sent under its id while unanswered (no answerer, timeouts, overload), from when
+    it was first asked, also across a resume; then it fails and its budget is given back (inf: never)."""
     share_feedback: bool = False
     """Also learn from other learners' answered queries on feedback/*."""
     connect: tuple[str, ...] = field(default=(), metadata=option(repeat=True))

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from experts.training import add_demo_expert_arguments, demo_experts
 from learner_client.agent.run import run_learner
+from learner_client.agent.stopping import StopRequest
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.plots import plot_runs
 from network.processes import oracle_command, spawn, stop_and_report, wait_until_answering
@@ -58,12 +59,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_dir=args.run_dir / "learned",
             connect=(endpoint,),
         )
-        print(f"\nlearner: PPO on {args.env} from feedback of all six types, {args.budget} items")
-        learned_summary = run_learner(learned)
-        print("\nbaseline: the same PPO on the true reward")
-        true_summary = run_learner(replace(learned, reward=RewardSource.TRUE, run_dir=args.run_dir / "true"))
+        with StopRequest().installed() as stop:  # Ctrl-C ends a run in order, and the demo with it
+            print(f"\nlearner: PPO on {args.env} from feedback of all six types, {args.budget} items")
+            learned_summary = run_learner(learned, stop)
+            if not stop.requested:
+                print("\nbaseline: the same PPO on the true reward")
+                true_summary = run_learner(replace(learned, reward=RewardSource.TRUE, run_dir=args.run_dir / "true"),
+                                           stop)  # fmt: skip
     finally:
         stopped = stop_and_report(server, "the oracle")
+    if stop.requested:
+        print(f"\nstopped by {stop.describe()}: the same command resumes the runs")
+        return 0 if stopped else 1
     plot = plot_runs(
         {"learned (6 types)": learned.run_dir, "true reward": args.run_dir / "true"},
         args.run_dir / "learning_curves.png",

@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -26,6 +27,7 @@ from protocol import (
     encode,
 )
 from protocol.codec import REPLY_CLASSES as _REPLY_TYPES
+from protocol.messages import check_id
 
 
 class NoAnswererError(RuntimeError):
@@ -39,12 +41,17 @@ class FeedbackClient:
         session: an open Zenoh session (the caller closes it).
         env_id: the environment the queries are about.
         namespace: key prefix of the deployment.
+        asker: this asker's name, sent as the selector's ``asker`` parameter: answerers share their
+            work out per asker (``docs/protocol.md`` § 1, § 6.3). None: the anonymous share.
     """
 
-    def __init__(self, session: zenoh.Session, env_id: str, namespace: str = Keys().namespace) -> None:
+    def __init__(
+        self, session: zenoh.Session, env_id: str, namespace: str = Keys().namespace, asker: str | None = None
+    ) -> None:
         self.session = session
         self.env_id = env_id
         self.keys = Keys(namespace)
+        self.asker = None if asker is None else check_id("asker", asker)
         self._round_robin = itertools.count()
         self._lock = threading.Lock()
         self._serving: dict[FeedbackType, list[str]] | None = None
@@ -90,6 +97,21 @@ class FeedbackClient:
         with self._lock:
             self._serving = None
 
+    def watch_answerers(self, on_appeared: Callable[[str], None]) -> zenoh.Subscriber[None]:
+        """Call ``on_appeared(answerer_id)`` whenever an answerer of this environment comes up (or
+        back, after a restart or a lost connection); every change also drops what ``serving`` found.
+
+        ``on_appeared`` runs on a Zenoh thread: it must be quick and must not raise. Returns the
+        liveliness subscriber (undeclare it before closing the session).
+        """
+
+        def changed(sample: zenoh.Sample) -> None:
+            self.forget()
+            if sample.kind == zenoh.SampleKind.PUT:
+                on_appeared(self.keys.answerer_of(str(sample.key_expr)))
+
+        return self.session.liveliness().declare_subscriber(self.keys.all_alive(self.env_id), changed)
+
     def pick(self, feedback_type: FeedbackType, timeout: float = 2.0, max_age_s: float = 0.0) -> str:
         """An answerer serving ``feedback_type``, round robin over those alive (as ``serving``).
 
@@ -120,7 +142,8 @@ class FeedbackClient:
     ) -> Reply | ErrorReply:
         """As ``ask``, for already encoded bytes (benchmarks, malformed-input tests)."""
         key = self.keys.query(self.env_id, feedback_type, answerer)
-        replies = list(self.session.get(key, payload=payload, encoding=MSGPACK, timeout=timeout))
+        selector = key if self.asker is None else f"{key}?asker={self.asker}"
+        replies = list(self.session.get(selector, payload=payload, encoding=MSGPACK, timeout=timeout))
         if not replies:
             raise NoAnswererError(f"nothing answers on {key}")
         reply = replies[0]

@@ -20,7 +20,7 @@ from protocol.arrays import check_array
 from protocol.errors import ErrorCode, ValidationError
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS, MAX_STATUS_DETAILS, MAX_STRING_LENGTH
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Version of the message schema. Answerers reply ``schema_version_mismatch`` to any other."""
 
 _ID_PATTERN = re.compile(r"[A-Za-z0-9_.:\-]+")

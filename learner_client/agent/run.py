@@ -7,13 +7,11 @@ are normalised for the policy only; the reward models see raw observations.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +30,7 @@ from experts.loading import ALGORITHMS, load_vec_normalize, save_vec_normalize
 from experts.recipes import load_recipes
 from learner_client.agent.callback import FeedbackCallback
 from learner_client.agent.envs import LearnedRewardVecEnv, RecordingEnv
+from learner_client.agent.stopping import FEEDBACK_STOP_S, StopRequest
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.feedback.process import FeedbackSide
 from learner_client.messages import EncoderSpec, load_model_message, save_model_message
@@ -143,9 +142,17 @@ class _Checkpoint(BaseCallback):
             save_model_message(self.side.last_model, self.run_dir / REWARD_MODELS_FILE)
 
 
-def run_learner(config: LearnerConfig) -> RunSummary:
+def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSummary:
     """Train the agent for ``config.total_timesteps`` (resuming the run directory if it has a
-    checkpoint), and return (and write) its summary."""
+    checkpoint), and return (and write) its summary.
+
+    Args:
+        stop: ends the run early but in order (checkpoint, summary; the same command resumes it).
+            None: one that SIGTERM and SIGINT set is installed for the call (on the main thread).
+    """
+    if stop is None:
+        with StopRequest().installed() as installed:
+            return run_learner(config, installed)
     torch.set_num_threads(1)
     run_dir = config.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -176,38 +183,63 @@ def run_learner(config: LearnerConfig) -> RunSummary:
     _keep_earlier_progress(run_dir / "logs")
     model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"]))
     saver = _Checkpoint(run_dir, config.checkpoint_every, env)
-    stopper = _StopOnSigterm()
-    callbacks: list[BaseCallback] = [saver, stopper]
+    callbacks: list[BaseCallback] = [saver, _StopWhenRequested(stop)]
     feedback: FeedbackCallback | None = None
     remaining = config.total_timesteps - model.num_timesteps
+
+    finished = threading.Event()
+
+    def feedback_deadline() -> float:  # read again while waiting: a signal brings it forward
+        return stop.deadline(FEEDBACK_STOP_S)
+
     try:
-        if learned:
+        # -- the feedback process (not started once a stop was asked for: nothing would use it)
+        if learned and not stop.requested:
             side = FeedbackSide(config, spec, joint_reward)
             saver.side = side
             if checkpoint.is_file() and (run_dir / REWARD_MODELS_FILE).is_file():
                 side.publish(load_model_message(run_dir / REWARD_MODELS_FILE))
-            side.start()
+            side.start(cancelled=lambda: stop.requested)
             sink.target = side.add_segment
             feedback = FeedbackCallback(side, joint_reward, reward_env)
             callbacks.append(feedback)
+            _stop_alongside(side, stop, until=finished)
+        # -- training, until its end or a stop request
         started = time.perf_counter()  # after the feedback process's start-up: steps/s is the agent's
-        if remaining > 0:
-            with stopper.installed():
-                model.learn(
-                    remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
-                    progress_bar=config.progress_bar,
-                )  # fmt: skip
+        if remaining > 0 and not stop.requested:
+            model.learn(
+                remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
+                progress_bar=config.progress_bar,
+            )  # fmt: skip
         remaining = int(model.num_timesteps) - (config.total_timesteps - remaining)  # steps taken (fewer if stopped)
         wall_s = time.perf_counter() - started
+        if stop.requested:
+            print(f"stopped by {stop.describe()} at {model.num_timesteps:,} steps: checkpointing (the same command "
+                  "resumes the run)", flush=True)  # fmt: skip
+        # -- checkpoint and summary
         saver.model = model
         saver.save()
         if side is not None:
-            side.stop()
+            side.stop(deadline=feedback_deadline)
         return _summarise(config, model, wall_s, remaining, feedback)
     finally:
+        finished.set()
         if side is not None:
-            side.stop()
+            side.stop(deadline=feedback_deadline)
         env.close()
+
+
+def _stop_alongside(side: FeedbackSide, stop: StopRequest, until: threading.Event, poll_s: float = 0.1) -> None:
+    """Tell the feedback process to stop as soon as a stop is requested, from a thread: it then
+    stops while the agent ends its update and writes its checkpoint, not after."""
+
+    def watch() -> None:
+        while not until.wait(poll_s):
+            if stop.requested:
+                side.ask_to_stop()
+                return
+
+    threading.Thread(target=watch, name="stop-feedback", daemon=True).start()
 
 
 def _keep_earlier_progress(log_dir: Path) -> None:
@@ -221,27 +253,17 @@ def _keep_earlier_progress(log_dir: Path) -> None:
         current.rename(log_dir / f"progress.{k}.csv")
 
 
-class _StopOnSigterm(BaseCallback):
-    """SIGTERM ends training at the next step; the run is then checkpointed and summarised as
-    usual, so the same command resumes it (a benchmark driver stopping its cells relies on this)."""
+class _StopWhenRequested(BaseCallback):
+    """Ends training at the next step once a stop is requested (SIGTERM, SIGINT); the run is then
+    checkpointed and summarised as usual, so the same command resumes it (a benchmark driver
+    stopping its cells relies on this)."""
 
-    def __init__(self) -> None:
+    def __init__(self, stop: StopRequest) -> None:
         super().__init__()
-        self.requested = threading.Event()
+        self.stop = stop
 
     def _on_step(self) -> bool:
-        return not self.requested.is_set()
-
-    @contextlib.contextmanager
-    def installed(self) -> Iterator[None]:
-        if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
-            yield
-            return
-        previous = signal.signal(signal.SIGTERM, lambda *_: self.requested.set())
-        try:
-            yield
-        finally:
-            signal.signal(signal.SIGTERM, previous)
+        return not self.stop.requested
 
 
 class _Sink:

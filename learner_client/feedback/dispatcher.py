@@ -1,8 +1,11 @@
 """Sending queries without ever blocking training, and hearing every answer on ``feedback/*``.
 
 ``submit`` logs a query and returns at once. Worker threads find an answerer (liveliness and
-status, cached), ask it, and retry with backoff on timeouts, overload or no answerer, so an
-oracle that is absent or restarts costs only latency. Answers go to the trainer's inbox.
+status, cached), ask it, and retry with capped backoff, always under the query's own id, so an
+oracle that is absent or restarts, for any length of time, costs only latency: a query is failed
+(its budget given back) only when its deadline passes, on an error reply that asking again cannot
+mend, or when answerers keep failing on it (internal errors). An answerer coming up wakes every
+waiting query at once. Answers go to the trainer's inbox.
 
 The subscriber on ``feedback/*`` also catches answers whose direct reply was lost (a timeout on
 our side, the answerer answered anyway) and, when sharing is on, feedback other learners on the
@@ -20,6 +23,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from learner_client.config import QUERY_DEADLINE_S
 from learner_client.feedback.records import FeedbackStore, Origin, QueryStatus
 from network.asker import FeedbackClient, NoAnswererError
 from protocol import (
@@ -42,6 +46,12 @@ CLOSE_TIMEOUT_S = 5.0
 
 RETRYABLE = {ErrorCode.OVERLOADED, ErrorCode.INTERNAL}
 """Error replies worth asking again (possibly another answerer); others mean the query is wrong."""
+FAULTS = {ErrorCode.INTERNAL}
+"""Retryable error replies that count against ``DispatchConfig.max_attempts``: an answerer that
+keeps failing on one query may be failing because of it. Overload is the answerer's state, not the
+query's: it is retried until the deadline, as absence is."""
+MAX_DOUBLINGS = 20
+"""Doublings of the backoff at most (past the cap it no longer matters; 2**n must stay a float)."""
 
 AnswerSink = Callable[[Query, Reply], None]
 
@@ -50,10 +60,17 @@ AnswerSink = Callable[[Query, Reply], None]
 class DispatchConfig:
     timeout_s: float = 60.0
     """How long one ask waits for its reply (a person may take minutes: raise it for them)."""
+    deadline_s: float = QUERY_DEADLINE_S
+    """How long a query is asked again, under its id, while it gets no answer, counted from when it
+    was first logged (a resumed run keeps counting); then it is failed and its budget given back
+    (inf: never). No answerer, timeouts and overload are retried until then, however many asks."""
     max_attempts: int = 5
-    """Asks per query before it is marked failed (its budget is given back)."""
+    """Asks of one query that answerers fail with an internal error, a reply to another query or
+    one that does not decode, before the query is failed (it is likely at fault itself)."""
     backoff_s: float = 1.0
-    """Wait before the first retry, doubled after each (capped at 30 s)."""
+    """Wait before the first retry, doubled after each, up to ``max_backoff_s``."""
+    max_backoff_s: float = 30.0
+    """The longest wait between two asks of a query (an answerer coming up wakes it sooner)."""
     workers: int = 4
     answerer_refresh_s: float = 5.0
 
@@ -84,7 +101,8 @@ class QueryDispatcher:
         on_answer: receives every answer (own, recovered or shared), once per query id.
         namespace: the deployment's key prefix.
         share: also use feedback other learners asked for on this environment.
-        config: timeouts, retries, workers.
+        config: timeouts, the deadline, retries, workers.
+        asker: this learner's name towards answerers (their fair shares are per asker).
     """
 
     def __init__(
@@ -96,8 +114,9 @@ class QueryDispatcher:
         namespace: str = Keys().namespace,
         share: bool = False,
         config: DispatchConfig = DispatchConfig(),
+        asker: str | None = None,
     ) -> None:
-        self.client = FeedbackClient(session, env_id, namespace)
+        self.client = FeedbackClient(session, env_id, namespace, asker=asker)
         self.env_id, self.store, self.on_answer, self.share, self.config = env_id, store, on_answer, share, config
         self.stats = DispatchStats()
         self._queue: queue.PriorityQueue[tuple[float, int, Query | None]] = queue.PriorityQueue()
@@ -108,12 +127,17 @@ class QueryDispatcher:
         self._lock = threading.Lock()
         self._closed = threading.Event()
         self._in_flight: set[str] = set()
+        self._entry_of: dict[str, int] = {}  # query id -> order of its one live queue entry (others are stale)
+        self._waiting: dict[str, Query] = {}  # backing off before another ask: woken by an answerer coming up
+        self._deadline_of: dict[str, float] = {}  # query id -> wall-clock time it fails at
+        self._faults: dict[str, int] = {}  # query id -> asks answerers failed (see FAULTS)
         self._workers = [
             threading.Thread(target=self._work, name=f"query-worker-{i}", daemon=True) for i in range(config.workers)
         ]
         for worker in self._workers:
             worker.start()
         self._subscriber = session.declare_subscriber(self.client.keys.all_feedback(), self._on_record)
+        self._answerers = self.client.watch_answerers(self._on_answerer)
 
     def submit(self, query: Query, items: int) -> None:
         """Queue ``query`` for sending; returns at once (a worker logs it before sending it)."""
@@ -132,14 +156,20 @@ class QueryDispatcher:
         with self._lock:
             return len(self._in_flight)
 
-    def close(self) -> None:
-        """Stop the workers (queries still queued stay pending in the log) and the subscriber."""
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
+        """Stop the workers (queries still queued stay pending in the log) and the subscribers.
+
+        Args:
+            timeout_s: how long to wait for asks in flight; those still waiting after it are
+                abandoned and stay pending (a resumed run re-sends them under their ids).
+        """
         self._closed.set()
         for _ in self._workers:
             self._put(0.0, None)  # wakes a worker to exit
-        deadline = time.monotonic() + CLOSE_TIMEOUT_S  # asks in flight are abandoned after it: they stay pending
+        deadline = time.monotonic() + timeout_s
         for worker in self._workers:
             worker.join(timeout=max(deadline - time.monotonic(), 0.0))
+        self._answerers.undeclare()
         self._subscriber.undeclare()
 
     def _enqueue(self, query: Query, delay_s: float) -> None:
@@ -150,23 +180,30 @@ class QueryDispatcher:
     def _put(self, due: float, query: Query | None) -> None:
         with self._lock:
             self._order += 1  # unique: entries never compare by their query
+            if query is not None:  # a query's earlier entry, if any, goes stale
+                self._entry_of[query.query_id] = self._order
             self._queue.put((due, self._order, query))
 
     def _work(self) -> None:
         while not self._closed.is_set():
-            due, _, query = self._queue.get()
+            due, order, query = self._queue.get()
             if query is None or self._closed.is_set():
                 return
+            with self._lock:
+                if self._entry_of.get(query.query_id) != order:
+                    continue  # stale: the query was woken early, or is done
             wait = due - time.monotonic()
-            if wait > 0:  # not due yet: put it back and sleep a little (other queries may be due)
-                self._put(due, query)
+            if wait > 0:  # not due yet: put it back as it was and sleep a little (others may be due)
+                self._queue.put((due, order, query))
                 self._closed.wait(min(wait, 0.2))
                 continue
+            with self._lock:
+                self._waiting.pop(query.query_id, None)
             try:
                 self._ask(query)
             except Exception:  # a worker must survive anything: log, and retry the query later
                 log.exception("asking %s failed unexpectedly", query.query_id)
-                self._retry_or_fail(query, "internal error in the dispatcher")
+                self._retry(query, "internal error in the dispatcher", fault=True)
 
     def _ask(self, query: Query) -> None:
         with self._lock:
@@ -176,7 +213,12 @@ class QueryDispatcher:
         if self.store.status_of(query.query_id) is QueryStatus.ANSWERED:  # recovered from feedback/*
             self._done(query.query_id)
             return
-        attempt_error: str | None = None
+        left_s = self._deadline(query.query_id) - time.time()
+        if left_s <= 0:
+            last = self.store.last_error(query.query_id)
+            self._fail(query, f"no answer within its deadline of {self.config.deadline_s:g} s"
+                              + (f" (last: {last})" if last else ""))  # fmt: skip
+            return
         try:
             answerer = self.client.pick(query.feedback_type, timeout=2.0, max_age_s=self.config.answerer_refresh_s)
             if self._closed.is_set():
@@ -184,36 +226,66 @@ class QueryDispatcher:
             with self._lock:
                 self.stats.sent += 1
             started = time.perf_counter()
-            reply = self.client.ask(query, answerer, timeout=self.config.timeout_s)
-        except (NoAnswererError, TimeoutError) as error:
-            attempt_error = f"{type(error).__name__}: {error}"
-            self.client.forget()  # look again next time
-        except (ProtocolError, zenoh.ZError) as error:  # type: ignore[misc]
-            attempt_error = f"{type(error).__name__}: {error}"
+            reply = self.client.ask(query, answerer, timeout=min(self.config.timeout_s, max(left_s, 1.0)))
+        except (NoAnswererError, TimeoutError, zenoh.ZError) as error:  # type: ignore[misc]
+            self.client.forget()  # nobody there (or gone mid-ask): look again, and ask until the deadline
+            self._retry(query, f"{type(error).__name__}: {error}", fault=False)
+        except ProtocolError as error:  # a reply that does not decode
+            self._retry(query, f"{type(error).__name__}: {error}", fault=True)
         else:
-            if isinstance(reply, ErrorReply):
-                attempt_error = f"{reply.code.value}: {reply.message}"
-                with self._lock:
-                    self.stats.errors[reply.code.value] = self.stats.errors.get(reply.code.value, 0) + 1
-                if reply.code not in RETRYABLE:
-                    self._fail(query, attempt_error)
-                    return
-            elif reply.query_id != query.query_id:
-                attempt_error = f"the reply is for query {reply.query_id!r}, not {query.query_id!r}"
-            else:
-                self._accept(query, reply, time.perf_counter() - started)
-                return
-        self._retry_or_fail(query, attempt_error)
+            self._reply(query, reply, time.perf_counter() - started)
 
-    def _retry_or_fail(self, query: Query, attempt_error: str | None) -> None:
-        self.store.attempted(query.query_id, attempt_error)
-        attempts = self.store.attempts(query.query_id)
-        if attempts >= self.config.max_attempts:
-            self._fail(query, attempt_error or "no answer")
+    def _reply(self, query: Query, reply: Reply | ErrorReply, latency_s: float) -> None:
+        if isinstance(reply, ErrorReply):
+            error = f"{reply.code.value}: {reply.message}"
+            with self._lock:
+                self.stats.errors[reply.code.value] = self.stats.errors.get(reply.code.value, 0) + 1
+            if reply.code not in RETRYABLE:
+                self._fail(query, error)  # asking again cannot mend it
+            else:
+                self._retry(query, error, fault=reply.code in FAULTS)
+        elif reply.query_id != query.query_id:
+            self._retry(query, f"the reply is for query {reply.query_id!r}, not {query.query_id!r}", fault=True)
+        else:
+            self._accept(query, reply, latency_s)
+
+    def _deadline(self, query_id: str) -> float:
+        """When the query fails if still unanswered (wall clock: its log entry outlives this run)."""
+        with self._lock:
+            deadline = self._deadline_of.get(query_id)
+        if deadline is None:
+            deadline = (self.store.created_at(query_id) or time.time()) + self.config.deadline_s
+            with self._lock:
+                self._deadline_of[query_id] = deadline
+        return deadline
+
+    def _retry(self, query: Query, error: str, fault: bool) -> None:
+        """Ask again after a backoff, or fail the query once answerers have failed on it too often."""
+        self.store.attempted(query.query_id, error)
+        with self._lock:
+            faults = self._faults[query.query_id] = self._faults.get(query.query_id, 0) + int(fault)
+        if fault and faults >= self.config.max_attempts:
+            self._fail(query, f"{error} (answerers failed {faults} asks of it)")
             return
+        attempts = self.store.attempts(query.query_id)
+        backoff = self.config.backoff_s * 2.0 ** min(attempts - 1, MAX_DOUBLINGS)
+        left_s = self._deadline(query.query_id) - time.time()  # fail on time, not a whole backoff late
         with self._lock:
             self.stats.retried += 1
-        self._enqueue(query, delay_s=min(self.config.backoff_s * 2 ** (attempts - 1), 30.0))
+        self._enqueue(query, delay_s=max(min(backoff, self.config.max_backoff_s, left_s), 0.0))
+        with self._lock:  # after its entry: a wake-up from now on makes that entry stale
+            self._waiting[query.query_id] = query
+
+    def _on_answerer(self, answerer: str) -> None:
+        """An answerer came up (runs on a Zenoh thread: quick): ask every waiting query now."""
+        if self._closed.is_set():
+            return
+        with self._lock:
+            waiting, self._waiting = list(self._waiting.values()), {}
+        if waiting:
+            log.info("answerer %s is up: asking %d waiting queries again", answerer, len(waiting))
+        for query in waiting:
+            self._put(time.monotonic(), query)
 
     def served_types(self) -> set[FeedbackType]:
         """The types some live answerer serves now (answerer discovery is cached for
@@ -243,9 +315,13 @@ class QueryDispatcher:
         with self._lock:
             self._in_flight.discard(query_id)
             self._items.pop(query_id, None)
+            for per_query in (self._entry_of, self._waiting, self._deadline_of, self._faults):
+                per_query.pop(query_id, None)
 
     def _on_record(self, sample: zenoh.Sample) -> None:
         """A ``FeedbackRecord`` on ``feedback/*`` (runs on a Zenoh thread: quick, never raises)."""
+        if self._closed.is_set():  # the store may be closed under a late record
+            return
         try:
             record = decode(sample.payload.to_bytes())
             if not isinstance(record, FeedbackRecord) or record.env_id != self.env_id:

@@ -81,10 +81,12 @@ class QueryPlanner:
     def start(self) -> None:
         self._thread.start()
 
-    def stop(self) -> None:
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """End the planning thread: no query is sent after it returns, unless ``timeout_s`` passed
+        with the thread still choosing one."""
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout=30)
+        self._thread.join(timeout=timeout_s)
 
     def request(self, step: int) -> None:
         """The agent has taken ``step`` steps (cheap: called from the training loop)."""

@@ -12,15 +12,31 @@ forked: Zenoh must not be open across a fork) at a lower priority:
 
 The agent scores its steps with the last model received. Messages between the two are pickled
 through ``multiprocessing`` pipes on this machine only; nothing pickled ever crosses the network.
+
+The agent's process owns the child's life: it stops it in order with ``Stop`` (or kills it when that
+takes too long). The child ignores SIGINT (a Ctrl-C reaches the whole process group: the agent's
+process handles it), stops in order on a SIGTERM of its own, and exits at once when the agent's
+process is gone, however it died, even by SIGKILL: nothing it holds is lost by that (the query log
+is SQLite, whose committed writes survive a killed process, and pending queries are re-sent by a
+resumed run).
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import logging
+import math
 import multiprocessing as mp
 import os
 import queue
+import signal
+import sys
+import threading
 import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -56,6 +72,18 @@ from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS
 log = logging.getLogger(__name__)
 
 CHILD_NICE = 10
+SHUTDOWN_S = 4.0
+"""The child's orderly stop at most, after ``Stop`` or a SIGTERM: asks still in flight are abandoned
+(they stay pending in the log) and a reward-training round ends early."""
+ASKS_IN_FLIGHT_S = 2.0
+"""Of ``SHUTDOWN_S``, the wait for asks in flight (a person may take minutes: the log keeps them)."""
+STOP_TIMEOUT_S = 30.0
+"""How long ``FeedbackSide.stop`` waits for the child's orderly stop before it kills it."""
+PARENT_POLL_S = 0.5
+"""How often the child looks whether the agent's process is still its parent."""
+EXIT_PARENT_GONE = 3
+"""The child's exit code when it left because the agent's process was gone."""
+HELD_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 def validate(config: LearnerConfig) -> None:
@@ -106,7 +134,8 @@ class _Child:
             on_answer=lambda q, r: self.trainer.inbox.put((q, r)),
             namespace=config.namespace,
             share=config.share_feedback,
-            config=DispatchConfig(timeout_s=config.query_timeout_s),
+            config=DispatchConfig(timeout_s=config.query_timeout_s, deadline_s=config.query_deadline_s),
+            asker=asker_name(config.run_dir),
         )
         for query in self.store.pending():
             self.dispatcher.resend(query, item_count(query))
@@ -178,20 +207,16 @@ class _Child:
             planning_s=self.planner.planning_s,
         )
 
-    def run(self, inbox: Any) -> None:
+    def run(self, inbox: Any, terminated: _Terminated) -> None:
+        """Serve the agent's process until ``Stop`` or SIGTERM, then stop in order (``shut_down``)."""
         self.trainer.start()
         self.planner.start()
         last_stats = 0.0
-        parent = mp.parent_process()
         try:
-            while True:
+            while not terminated.flag:
                 message: ToFeedback | None = None
-                try:
-                    message = inbox.get(timeout=1.0)
-                except queue.Empty:
-                    if parent is not None and not parent.is_alive():
-                        log.warning("the agent's process is gone: stopping")
-                        break
+                with contextlib.suppress(queue.Empty):
+                    message = inbox.get(timeout=0.5)
                 match message:
                     case NewSegment(recorded=recorded):
                         self.pool.add(recorded)
@@ -203,24 +228,82 @@ class _Child:
                     last_stats = time.monotonic()
                     self.outbox.put(self.stats())
         finally:
-            self.planner.stop()
-            self.dispatcher.close()  # answers still arriving go to the trainer's inbox first
-            self.trainer.stop()
+            self.shut_down()
+
+    def shut_down(self) -> None:
+        """Stop asking, take in the answers that arrived, send the last counters: within ``SHUTDOWN_S``."""
+        deadline = time.monotonic() + SHUTDOWN_S
+
+        def left(most: float = math.inf) -> float:
+            return max(min(deadline - time.monotonic(), most), 0.1)
+
+        self.planner.stop(timeout_s=left())
+        self.dispatcher.close(timeout_s=left(ASKS_IN_FLIGHT_S))  # answers arriving meanwhile reach the inbox
+        if self.trainer.stop(timeout_s=left()):  # else its round still runs: its data must not move under it
             self.trainer.ingest()
             self.evaluation()
-            self.outbox.put(self.stats())
-            self.session.close()
-            self.store.close()
-            self.outbox.put(Finished())
+        self.outbox.put(self.stats())
+        self.session.close()
+        self.store.close()
+        self.outbox.put(Finished())
 
 
-def _child_main(config: LearnerConfig, spec: EncoderSpec, inbox: Any, outbox: Any) -> None:
+class _Terminated:
+    """Set by the child's SIGTERM handler (which must take no lock: it interrupts the main thread)."""
+
+    def __init__(self) -> None:
+        self.flag = False
+
+    def __call__(self, _signum: int, _frame: FrameType | None) -> None:
+        self.flag = True
+
+
+def _child_main(config: LearnerConfig, spec: EncoderSpec, inbox: Any, outbox: Any, parent_pid: int) -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s feedback-side %(name)s: %(message)s")
+    _exit_with_parent(parent_pid)
+    terminated = _Terminated()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C to the group: the agent's process stops us
+    signal.signal(signal.SIGTERM, terminated)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)  # held since the start (``_signals_held``)
     torch.set_num_threads(1)
     os.nice(CHILD_NICE)  # the agent's process wins a contended core
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s feedback-side %(name)s: %(message)s")
     child = _Child(config, spec, outbox)
     outbox.put(Ready())
-    child.run(inbox)
+    child.run(inbox, terminated)
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Exit this process as soon as ``parent_pid`` is no longer its parent (it died, by any signal).
+
+    A watch on ``os.getppid()``, not ``PR_SET_PDEATHSIG``: that fires when the *thread* that started
+    this process ends, not the process. The exit is ``os._exit``, with no cleanup that could hang on
+    Zenoh or on a queue nobody reads any more.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        log.warning("the agent's process (pid %d) is gone: exiting; its pending queries stay in the log", parent_pid)
+        with contextlib.suppress(Exception):
+            sys.stderr.flush()
+        os._exit(EXIT_PARENT_GONE)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGTERM and SIGINT held back on this thread inside the block (delivered to it after).
+
+    A process started inside inherits the mask: the child starts with both held, so a Ctrl-C to the
+    whole group cannot kill it while it is still importing; ``_child_main`` installs its handlers,
+    then lets them through.
+    """
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -243,55 +326,82 @@ class FeedbackSide:
         self._to_child: Any = context.Queue()
         self._from_child: Any = context.Queue()
         self._process = context.Process(
-            target=_child_main, args=(config, spec, self._to_child, self._from_child), name="feedback-side", daemon=True
+            target=_child_main,
+            args=(config, spec, self._to_child, self._from_child, os.getpid()),
+            name="feedback-side",
+            daemon=True,
         )
         self.stats = FeedbackStats()
         self.models_received = 0
         self.last_model: ModelMessage | None = None
         self.died = False
         """The child exited before it was asked to: training goes on with the last model received."""
-        self._done = False
+        self._done = False  # its last message (``Finished``) came
+        self._started = False
+        self._ready = False
+        self._stop_sent = False
+        self._stopped = False
 
-    def start(self, timeout_s: float = 120.0) -> None:
-        """Start the child and wait until it is ready (its Zenoh session is open)."""
-        self._process.start()
+    def start(self, timeout_s: float = 120.0, cancelled: Callable[[], bool] = lambda: False) -> bool:
+        """Start the child and wait until it is ready (its Zenoh session is open).
+
+        Returns:
+            True once it is ready; False if ``cancelled()`` became true first (a stop was asked for:
+            ``stop`` then ends the child, ready or not).
+
+        Raises:
+            RuntimeError: the child exited, or was not ready within ``timeout_s``.
+        """
+        with _signals_held():
+            self._process.start()
+        self._started = True
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            if cancelled():
+                return False
             try:
-                message = self._from_child.get(timeout=1.0)
+                message = self._from_child.get(timeout=0.2)
             except queue.Empty:
                 if not self._process.is_alive():
                     raise RuntimeError(f"the feedback process exited with code {self._process.exitcode}") from None
                 continue
             if isinstance(message, Ready):
-                return
+                self._ready = True
+                return True
         raise RuntimeError(f"the feedback process was not ready within {timeout_s} s")
 
     def add_segment(self, recorded: RecordedSegment) -> None:
-        if not self.died:  # a dead child reads nothing: its pipe would fill and block this process
+        if self._listening():  # a child that reads nothing would fill its pipe and block this process
             self._to_child.put(NewSegment(recorded))
 
     def request(self, step: int) -> None:
-        if not self.died:
+        if self._listening():
             self._to_child.put(StepReached(step))
+
+    def _listening(self) -> bool:
+        return not (self.died or self._done or self._stop_sent)
+
+    def ask_to_stop(self) -> None:
+        """Send ``Stop`` now, without waiting (``stop`` waits): the child then stops while this
+        process finishes its own work. Safe from another thread; sent once."""
+        if self._started and not self._stop_sent:
+            self._stop_sent = True
+            self._to_child.put(Stop())
 
     def poll(self) -> int:
         """Take what the child sent (models are published at once); return the models received."""
-        received = 0
-        if not self.died and not self._done and not self._process.is_alive():
+        alive = self._process.is_alive()  # before reading: a child that exited has sent all it will
+        received = self._drain()
+        if self._started and not alive and not self.died and not self._stop_sent:
             self.died = True
             self._to_child.cancel_join_thread()  # nothing will read what is still buffered
-            log.error(
-                "the feedback process exited unexpectedly (code %s): no more feedback; training goes on "
-                "with the last reward model received",
-                self._process.exitcode,
-            )
-        while True:
-            try:
-                message = self._from_child.get_nowait()
-            except queue.Empty:
-                return received
-            received += self._handle(message)
+            if self._done:
+                log.warning("the feedback process stopped on its own (SIGTERM?): no more feedback; training "
+                            "goes on with the last reward model received")  # fmt: skip
+            else:
+                log.error("the feedback process exited unexpectedly (code %s): no more feedback; training goes "
+                          "on with the last reward model received", self._process.exitcode)  # fmt: skip
+        return received
 
     def publish(self, message: ModelMessage) -> None:
         """Score with ``message``'s models from now on (also used to restore a resumed run's)."""
@@ -300,12 +410,13 @@ class FeedbackSide:
         )
         self.last_model = message
 
-    def _drain(self) -> None:
+    def _drain(self) -> int:
+        received = 0
         while True:
             try:
-                self._handle(self._from_child.get_nowait())
+                received += self._handle(self._from_child.get_nowait())
             except queue.Empty:
-                return
+                return received
 
     def _handle(self, message: FromFeedback) -> int:
         match message:
@@ -319,29 +430,37 @@ class FeedbackSide:
                 self._done = True
         return 0
 
-    def stop(self, timeout_s: float = 90.0) -> None:
-        """Ask the child to finish (pending queries stay in the log), take its last counters."""
-        if self._done or self.died or not self._process.is_alive():
-            if not self._done:
-                self._to_child.cancel_join_thread()
-            self._drain()
-            self._process.join(timeout=5)
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S, deadline: Callable[[], float] = lambda: math.inf) -> None:
+        """Ask the child to finish in order (pending queries stay in the log) and take its last
+        counters; kill it if it is still there after ``timeout_s`` or at ``deadline()``, whichever
+        comes first (``time.monotonic()``'s clock, read again while waiting: a stop request can bring
+        it forward). A child that never became ready is killed at once: it has done nothing yet that
+        an orderly stop would keep. Once stopped, stopping again does nothing."""
+        if self._stopped or not self._started:
+            self._stopped = True
             return
-        self._to_child.put(Stop())
-        deadline = time.monotonic() + timeout_s
-        while (
-            not self._done
-            and time.monotonic() < deadline
-            and (self._process.is_alive() or not self._from_child.empty())
-        ):
-            try:
-                self._handle(self._from_child.get(timeout=0.5))
-            except queue.Empty:
+        self._stopped = True
+        give_up_at = time.monotonic() + timeout_s if self._ready else -math.inf
+        if self._ready and self._process.is_alive() and not self._done:
+            self.ask_to_stop()
+        while self._process.is_alive() and time.monotonic() < min(give_up_at, deadline()):
+            if self._done:  # its last message came: it is exiting
+                self._process.join(timeout=0.2)
                 continue
-        self._process.join(timeout=max(deadline - time.monotonic(), 1.0))
-        if not self._done:
-            self._to_child.cancel_join_thread()
-        if self._process.is_alive():
-            log.warning("the feedback process did not stop within %s s; terminating it", timeout_s)
-            self._process.terminate()
-            self._process.join(5)
+            with contextlib.suppress(queue.Empty):
+                self._handle(self._from_child.get(timeout=0.2))
+        if self._process.is_alive():  # never read its pipe after this: it may die halfway through a message
+            if self._ready:
+                log.warning("the feedback process did not stop in time: killing it (pending queries stay in the log)")
+            self._process.kill()
+            self._process.join(timeout=5.0)
+        else:
+            self._drain()  # a child flushes its pipe before it exits
+            self._process.join(timeout=1.0)
+        self._to_child.cancel_join_thread()  # nothing reads it any more: never wait on it at exit
+
+
+def asker_name(run_dir: Path) -> str:
+    """This run's name towards answerers: the same across restarts of the run, another for another
+    run directory (``learner-`` and 8 hex digits of its absolute path)."""
+    return "learner-" + hashlib.sha1(str(run_dir.resolve()).encode()).hexdigest()[:8]

@@ -158,6 +158,18 @@ class FeedbackStore:
             row = self._db.execute("SELECT attempts FROM queries WHERE query_id = ?", (query_id,)).fetchone()
         return int(row[0]) if row else 0
 
+    def created_at(self, query_id: str) -> float | None:
+        """When the query was first logged (seconds since the epoch; its deadline counts from it)."""
+        with self._lock:
+            row = self._db.execute("SELECT created_at FROM queries WHERE query_id = ?", (query_id,)).fetchone()
+        return float(row[0]) if row else None
+
+    def last_error(self, query_id: str) -> str | None:
+        """Why the query's latest ask got no answer (None: no failed ask, or not logged)."""
+        with self._lock:
+            row = self._db.execute("SELECT error FROM queries WHERE query_id = ?", (query_id,)).fetchone()
+        return str(row[0]) if row and row[0] is not None else None
+
     def status_of(self, query_id: str) -> QueryStatus | None:
         with self._lock:
             row = self._db.execute("SELECT status FROM queries WHERE query_id = ?", (query_id,)).fetchone()
@@ -231,6 +243,7 @@ def read_export(path: Path) -> Iterator[FeedbackRecord]:
 def item_count(query: Query) -> int:
     """Items in a query (segments, pairs or start states)."""
     return len(asked_items(query))
+
 
 def _decode_query(data: bytes) -> Query:
     message = decode(data)

@@ -124,10 +124,14 @@ class RewardTrainer:
         self._thread = threading.Thread(target=self._run, name="reward-trainer", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout: float = 30.0) -> None:
+    def stop(self, timeout_s: float = 30.0) -> bool:
+        """End the background loop (a round in progress ends after its current epoch); False if it
+        is still running after ``timeout_s``."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout)
+            self._thread.join(timeout_s)
+            return not self._thread.is_alive()
+        return True
 
     def _run(self) -> None:
         torch.set_num_threads(1)
@@ -264,7 +268,7 @@ class RewardTrainer:
                     stale += 1
                 if stale >= self.config.patience:
                     break
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline or self._stop.is_set():  # stopping: keep what was learnt so far
                 break
         if best_state is not None:
             model.load_state_dict(best_state)

@@ -1,4 +1,4 @@
-"""Fixtures of the learner's unit tests."""
+"""Fixtures of the learner's unit tests, and the oracle its process tests run against."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 import zenoh
 
 from network.zenoh_config import free_port, zenoh_config
+from tests.support.servers import ServerProcess, running_server
 
 
 @pytest.fixture
@@ -21,3 +22,11 @@ def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
     ):
         time.sleep(0.5)  # let the peers connect
         yield learner_side, answerer_side
+
+
+@pytest.fixture(scope="module")
+def oracle(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """An ``oracle-server`` with no experts (it serves the types that need none), for a module's
+    ``learner-client`` processes; stopped with SIGTERM after the module, it must exit with 0."""
+    with running_server(tmp_path_factory.mktemp("oracle"), "learner-oracle", expert_dir=None) as server:
+        yield server

@@ -8,6 +8,7 @@ error, or ratings. No oracle is needed to test retries, failures and ``feedback/
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -68,21 +69,61 @@ def test_a_bad_request_fails_at_once_and_gives_its_budget_back(
         store.close()
 
 
-def test_no_answerer_is_retried_with_backoff_then_failed(
+def test_no_answerer_is_retried_past_any_try_count_until_its_deadline(
     sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
 ) -> None:
     learner, _ = sessions
     store = FeedbackStore(tmp_path / "f.sqlite")
-    dispatcher = QueryDispatcher(learner, ENV, store, Answers(), config=FAST)
+    dispatcher = QueryDispatcher(learner, ENV, store, Answers(), config=replace(FAST, deadline_s=2.0))
     try:
         started = time.monotonic()
         dispatcher.submit(rating_query("q-nobody"), items=2)
         wait_until(lambda: store.status_of("q-nobody") is QueryStatus.FAILED, timeout=30)
-        assert time.monotonic() - started >= 0.1 + 0.2  # two backoffs before the third attempt
-        assert store.attempts("q-nobody") == 3
+        assert time.monotonic() - started >= 2.0  # its deadline, not a number of tries
+        assert store.attempts("q-nobody") > FAST.max_attempts  # absence does not count against the answerer
         assert dispatcher.stats.failed_items == 2
     finally:
         dispatcher.close()
+        store.close()
+
+
+def test_internal_errors_of_a_present_answerer_fail_the_query_after_max_attempts(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    learner, answerer_session = sessions
+    answerer = ScriptedAnswerer(
+        answerer_session, lambda q, _: p.ErrorReply(q.query_id, "scripted", p.ErrorCode.INTERNAL, "crashed")
+    )
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    dispatcher = QueryDispatcher(learner, ENV, store, Answers(), config=FAST)
+    try:
+        dispatcher.submit(rating_query("q-poison"), items=2)
+        wait_until(lambda: store.status_of("q-poison") is QueryStatus.FAILED)
+        assert answerer.calls == FAST.max_attempts  # bounded: the query may be what makes it fail
+        assert dispatcher.stats.errors == {"internal": FAST.max_attempts} and dispatcher.stats.failed_items == 2
+    finally:
+        dispatcher.close()
+        answerer.close()
+        store.close()
+
+
+def test_a_resumed_query_past_its_deadline_fails_at_once(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    learner, answerer_session = sessions
+    answerer = ScriptedAnswerer(answerer_session, lambda q, _: p.RatingReply(q.query_id, "scripted", (3, 4)))
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    store.add_query(rating_query("q-old"), 2, Origin.OWN)  # logged by an earlier run
+    dispatcher = QueryDispatcher(learner, ENV, store, Answers(), config=replace(FAST, deadline_s=0.5))
+    try:
+        time.sleep(0.6)
+        dispatcher.resend(rating_query("q-old"), items=2)
+        wait_until(lambda: store.status_of("q-old") is QueryStatus.FAILED)
+        assert answerer.calls == 0  # its deadline counts from when it was first logged
+        assert "deadline" in (store.last_error("q-old") or "") and dispatcher.stats.failed == 1
+    finally:
+        dispatcher.close()
+        answerer.close()
         store.close()
 
 

@@ -51,7 +51,7 @@ def test_every_message_class_is_covered() -> None:
 def test_envelope_schema_and_kind(name: str, build: Any) -> None:
     message = build()
     wire = to_wire(message)
-    assert wire["schema"] == p.SCHEMA_VERSION == 2
+    assert wire["schema"] == p.SCHEMA_VERSION == 3
     assert type(wire["schema"]) is int
     assert wire["kind"] == name.split("/")[0]
     if isinstance(message, p.Query):  # type: ignore[arg-type]
@@ -145,18 +145,18 @@ def test_encode_rejects_non_messages_and_oversized_messages() -> None:
 # --- the worked example of docs/protocol.md ----------------------------------------------------
 
 EXAMPLE_QUERY_HEX = (
-    "85a6736368656d6102a46b696e64ac726174696e672e7175657279a871756572795f6964a3712d31a6656e765f6964a6546f792d7630"
+    "85a6736368656d6103a46b696e64ac726174696e672e7175657279a871756572795f6964a3712d31a6656e765f6964a6546f792d7630"
     "a87365676d656e74739183ac6f62736572766174696f6e7383a56474797065a33c6634a57368617065920202a464617461c410000000"
     "000000803f0000003f000080bfa7616374696f6e7383a56474797065a33c6634a57368617065920201a464617461c4080000803e0000"
     "80bea5737461727483a76261636b656e64a66d756a6f636fad656c61707365645f737465707300a77068797369637383a56474797065"
     "a33c6638a573686170659103a464617461c4180000000000000000000000000000e03f0000000000000000"
 )
 EXAMPLE_REPLY_HEX = (
-    "85a6736368656d6102a46b696e64ac726174696e672e7265706c79a871756572795f6964a3712d31a8616e737765726572a26131a772"
+    "85a6736368656d6103a46b696e64ac726174696e672e7265706c79a871756572795f6964a3712d31a8616e737765726572a26131a772"
     "6174696e67739107"
 )
 EXAMPLE_ERROR_HEX = (
-    "86a6736368656d6102a46b696e64a56572726f72a871756572795f6964a3712d31a8616e737765726572a26131a4636f6465b177726f"
+    "86a6736368656d6103a46b696e64a56572726f72a871756572795f6964a3712d31a8616e737765726572a26131a4636f6465b177726f"
     "6e675f656e7669726f6e6d656e74a76d657373616765bd7468697320616e73776572657220686f6c647320486f707065722d7635"
 )
 
@@ -246,7 +246,7 @@ def test_trailing_bytes_are_rejected() -> None:
     expect_decode_error(p.encode(p.RatingReply("q", "a", (1,))) + b"\x00", BAD, "not valid msgpack")
 
 
-@pytest.mark.parametrize("schema", [0, 1, 3, -1, 99, "2", None, [2]])
+@pytest.mark.parametrize("schema", [0, 1, 2, 4, -1, 99, "3", None, [3]])
 def test_wrong_schema_version(schema: Any) -> None:
     wire = to_wire(Make.rating_query())
     if schema is None:
@@ -262,13 +262,13 @@ def test_wrong_schema_version(schema: Any) -> None:
 def test_schema_is_checked_before_kind_and_fields() -> None:
     """A future version may add kinds and fields: the answer must still be a version mismatch."""
     error = expect_decode_error(
-        pack({"schema": 3, "kind": "ranking.query", "query_id": "q-9", "new": 1}), p.ErrorCode.SCHEMA_VERSION_MISMATCH
+        pack({"schema": 4, "kind": "ranking.query", "query_id": "q-9", "new": 1}), p.ErrorCode.SCHEMA_VERSION_MISMATCH
     )
     assert error.query_id == "q-9"
 
 
-@pytest.mark.parametrize("schema", [True, 2.0])
-def test_schema_must_be_the_integer_two(schema: Any) -> None:
+@pytest.mark.parametrize("schema", [True, 3.0])
+def test_schema_must_be_the_integer_three(schema: Any) -> None:
     wire = to_wire(Make.rating_query())
     wire["schema"] = schema
     expect_decode_error(pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH)
@@ -372,7 +372,7 @@ def test_unknown_extra_field_of_other_kinds(message: Any, name: str) -> None:
 
 def test_nested_record_messages_must_not_carry_schema() -> None:
     wire = to_wire(p.FeedbackRecord("e", Make.rating_query(), p.RatingReply("q-1", "a", (3, 4)), 1.0, 0.5))
-    wire["reply"]["schema"] = 2
+    wire["reply"]["schema"] = 3
     expect_decode_error(pack(wire), BAD, "rating.reply: unknown field(s) ['schema']")
 
 
@@ -485,7 +485,7 @@ def test_malformed_shape(shape: Any) -> None:
 
 
 def test_oversized_payload_is_rejected_before_parsing() -> None:
-    header = pack({"schema": 2, "kind": "rating.query", "query_id": "q-1"})
+    header = pack({"schema": 3, "kind": "rating.query", "query_id": "q-1"})
     expect_decode_error(
         header + b"\x00" * (MAX_MESSAGE_BYTES + 1 - len(header)),
         BAD,
@@ -529,13 +529,13 @@ def test_query_without_items() -> None:
 
 @pytest.mark.parametrize("rating", [0, 11, -1, 255, 5.0, 5.5, True, "5"])
 def test_rating_outside_one_to_ten(rating: Any) -> None:
-    data = pack({"schema": 2, "kind": "rating.reply", "query_id": "q", "answerer": "a", "ratings": [3, rating]})
+    data = pack({"schema": 3, "kind": "rating.reply", "query_id": "q", "answerer": "a", "ratings": [3, rating]})
     expect_decode_error(data, BAD, "ratings[1]")
 
 
 @pytest.mark.parametrize("rating", [1, 10])
 def test_rating_bounds_are_inclusive(rating: int) -> None:
-    data = pack({"schema": 2, "kind": "rating.reply", "query_id": "q", "answerer": "a", "ratings": [rating]})
+    data = pack({"schema": 3, "kind": "rating.reply", "query_id": "q", "answerer": "a", "ratings": [rating]})
     assert p.decode(data).ratings == (rating,)  # type: ignore[union-attr]
 
 
@@ -547,7 +547,7 @@ def test_bad_ids_in_a_query(bad_id: Any, field: str) -> None:
 
 @pytest.mark.parametrize("bad_id", ["", "a b", "a/b", "x" * 257, 3])
 def test_bad_answerer_in_a_reply(bad_id: Any) -> None:
-    data = pack({"schema": 2, "kind": "rating.reply", "query_id": "q", "answerer": bad_id, "ratings": [1]})
+    data = pack({"schema": 3, "kind": "rating.reply", "query_id": "q", "answerer": bad_id, "ratings": [1]})
     expect_decode_error(data, BAD, "answerer")
 
 
@@ -562,7 +562,7 @@ def test_id_with_trailing_newline_is_rejected() -> None:
 
 def test_query_id_is_not_recovered_when_unreadable() -> None:
     wire = to_wire(Make.rating_query())
-    wire.update(schema=3, query_id="x" * 300)
+    wire.update(schema=4, query_id="x" * 300)
     assert expect_decode_error(pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH).query_id is None
     wire.update(query_id=17)
     assert expect_decode_error(pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH).query_id is None
