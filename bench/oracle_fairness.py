@@ -10,7 +10,7 @@ per query. In one run, on one oracle:
    steps from every expert: ~96,000 simulated steps each, just under the cost cap) back to back.
 
 Target: loaded p99 <= 2 x solo p99 + one item (one expert's 1,000-step rollout from one start,
-measured here as the large query's solo latency x workers / (starts x policies)).
+measured here as the large query's solo latency x workers / (starts x experts); at beta 0 no random rollouts run).
 
 Run:  python -m bench.oracle_fairness --env Walker2d-v5
 """
@@ -39,8 +39,13 @@ ANSWERER = "fairness-oracle"
 LARGE_STARTS, LARGE_HORIZON = 24, 1000
 
 
-def ask(session: zenoh.Session, env_id: str, asker: str, query: p.Query) -> float:
-    """Seconds until the reply, which must be the query's reply type."""
+PARTS: dict[str, list[float]] = {}
+"""The server's own timings of the small asker's replies (their attachment), by tag and part."""
+
+
+def ask(session: zenoh.Session, env_id: str, asker: str, query: p.Query, tag: str | None = None) -> float:
+    """Seconds until the reply, which must be the query's reply type (its server timings kept under
+    ``tag``)."""
     key = f"{p.Keys().query(env_id, query.feedback_type, ANSWERER)}?asker={asker}"
     started = time.perf_counter()
     replies = list(session.get(key, payload=p.encode(query), encoding=MSGPACK, timeout=300))
@@ -48,13 +53,27 @@ def ask(session: zenoh.Session, env_id: str, asker: str, query: p.Query) -> floa
     assert replies and replies[0].ok is not None, f"no reply to {query.query_id}"
     reply = p.decode(replies[0].ok.payload.to_bytes())
     assert isinstance(reply, p.KINDS[query.feedback_type].reply), reply
+    attachment = replies[0].ok.attachment
+    if tag is not None and attachment is not None:
+        for part in attachment.to_bytes().decode().split(";"):
+            name, value = part.split("=")
+            PARTS.setdefault(f"{tag}/{name}", []).append(float(value))
     return seconds
+
+
+def parts_p50_ms() -> dict[str, float]:
+    """Median of each server timing of the measured small queries, in ms."""
+    return {k: float(np.median(v) * 1e3) for k, v in sorted(PARTS.items()) if not k.startswith("warm")}
 
 
 def small_latencies(session: zenoh.Session, env_id: str, pool: list[p.Segment], n: int, tag: str) -> list[float]:
     return [
         ask(
-            session, env_id, "small", p.RatingQuery(f"small-{tag}-{i}", env_id, segments=tuple(pool[8 * i % 392 :][:8]))
+            session,
+            env_id,
+            "small",
+            p.RatingQuery(f"small-{tag}-{i}", env_id, segments=tuple(pool[8 * i % 392 :][:8])),
+            tag,
         )
         for i in range(n)
     ]
@@ -93,7 +112,7 @@ def main() -> int:
                 "large",
                 p.DemonstrationQuery("large-solo", args.env, starts=starts, horizon=LARGE_HORIZON),
             )
-            item_s = large_solo * args.workers / (LARGE_STARTS * (experts + 1))
+            item_s = large_solo * args.workers / (LARGE_STARTS * experts)
             stop, large_done = threading.Event(), []
 
             def large_asker(index: int) -> None:
@@ -127,6 +146,7 @@ def main() -> int:
         "small_loaded_ms": {"p50": float(np.median(loaded) * 1e3), "p99": p99_loaded * 1e3},
         "large_solo_s": large_solo, "large_answered_while_loaded": len(large_done),
         "one_item_ms": item_s * 1e3, "bound_ms": bound * 1e3, "met": p99_loaded <= bound,
+        "small_server_parts_p50_ms": parts_p50_ms(),
     }  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

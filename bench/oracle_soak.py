@@ -36,6 +36,7 @@ import zenoh
 import protocol as p
 from bench.calibration_cache import keep_calibration, seed_calibration
 from experts import SHIPPED_EXPERT_DIR
+from experts.loading import ExpertFiles, load_expert
 from network import processes
 from network.zenoh_config import MSGPACK, free_port, zenoh_config
 from protocol.kinds import KINDS, Asked, answered_items, asked_items
@@ -207,16 +208,30 @@ def worker_pids(server_pid: int) -> list[int]:
     return pids
 
 
-def expert_segments(session: zenoh.Session, env_id: str, randoms: list[p.Segment]) -> list[p.Segment]:
-    """The experts' 50-step behaviour from the random segments' starts (asked in queries under the cap)."""
+def policy_segments(env_id: str, n: int, length: int, seed: int) -> list[p.Segment]:
+    """``n`` segments of the shipped policies' own behaviour (experts and checkpoints, as the
+    calibration set has), cut at random points of their episodes, recorded in a local simulator."""
+    files = ExpertFiles.find(SHIPPED_EXPERT_DIR, env_id)
+    policies = [load_expert(path) for path in (*files.experts, *files.checkpoints)]
+    sim, rng = make_simulator(env_id), np.random.default_rng(seed)
     found: list[p.Segment] = []
-    for first in range(0, len(randoms), 50):
-        starts = tuple(s.start for s in randoms[first : first + 50])
-        reply, _ = ask(
-            session, env_id, "driver", p.DemonstrationQuery(f"experts-{first}", env_id, starts=starts, horizon=50)
-        )
-        assert isinstance(reply, p.DemonstrationReply), reply
-        found.extend(d for d in reply.demonstrations if d is not None and len(d) >= 10)
+    while len(found) < n:
+        policy = policies[len(found) % len(policies)]
+        obs = sim.reset(seed=int(rng.integers(2**31)))
+        for _ in range(int(rng.integers(0, 400))):  # somewhere into the episode
+            obs, _, terminated, truncated = sim.step(policy.act(obs[None])[0])
+            if terminated or truncated:
+                obs = sim.reset(seed=int(rng.integers(2**31)))
+        start, observations, actions = sim.snapshot(), [], []
+        for _ in range(length):
+            action = policy.act(obs[None])[0]
+            observations.append(obs)
+            actions.append(action)
+            obs, _, terminated, truncated = sim.step(action)
+            if terminated or truncated:
+                break
+        if len(actions) >= 10:
+            found.append(p.Segment(np.stack(observations), np.stack(actions), start))
     return found
 
 
@@ -262,13 +277,13 @@ def main() -> int:
         processes.wait_until_answering(endpoint, args.env, answerer_id=ANSWERER, process=server, timeout_s=900)
         keep_calibration(args.cache_dir, state, args.env)
         randoms = random_segments(args.env, 200, 50, seed=0)
+        experts = policy_segments(args.env, 200, 50, seed=0)
         hostile = hostile_queries(args.env, randoms)
         tally = Tally()
         with zenoh.open(zenoh_config("peer", connect=[endpoint])) as session:
-            # Ordinary traffic like the calibration set: random behaviour and the experts' (which
-            # replays at beta 0). Random behaviour alone would displace the whole window over ten
-            # minutes, and the bins would follow it, as the paper's online bins should.
-            experts = expert_segments(session, args.env, randoms)
+            # Ordinary traffic like the calibration set: random behaviour and the shipped policies'
+            # own. Other traffic (random behaviour alone) displaces the whole window of 10,000 in
+            # ten minutes, and the bins follow it, as the paper's online bins should.
             pool = [*randoms, *experts]
             references = [*randoms[:8], *experts[:8]]
             before_status = status(session, args.env)

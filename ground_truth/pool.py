@@ -281,28 +281,35 @@ class _Task:
 
 
 class FairQueue:
-    """Tasks waiting for a worker: first in, first out per asker, askers served in turn.
+    """Tasks waiting for a worker: first in, first out per asker, and the asker served least so far
+    (among those with waiting work) goes first.
 
-    Round robin over askers with waiting work: an asker with a hundred tasks queued delays another
-    asker's task by at most one of its own tasks per worker, not by all of them.
+    An asker with a hundred tasks queued delays another asker's task by at most one of its own
+    tasks per worker, not by all of them: a newly arrived asker has been served least, so its task
+    is the next to run. Plain round robin by arrival put it behind the busy asker's next task
+    (measured: a small query's median wait 0.77 s beside a large asker, 1.6 tasks of 0.47 s). Two
+    busy askers alternate. An asker's count is forgotten when its queue empties.
     """
 
     def __init__(self) -> None:
         self._lanes: OrderedDict[str, deque[_Task]] = OrderedDict()
+        self._served: dict[str, int] = {}
 
     def put(self, task: _Task, *, first: bool = False) -> None:
         lane = self._lanes.setdefault(task.lane, deque())
+        self._served.setdefault(task.lane, 0)
         lane.appendleft(task) if first else lane.append(task)
 
     def take(self) -> _Task | None:
-        """The next task: the first of the asker whose turn it is (that asker then goes last)."""
+        """The next task: the first of the asker served least (the earliest to arrive among equals)."""
         if not self._lanes:
             return None
-        asker, lane = next(iter(self._lanes.items()))
+        asker = min(self._lanes, key=self._served.__getitem__)  # min keeps the first of equals
+        lane = self._lanes[asker]
         task = lane.popleft()
-        del self._lanes[asker]
-        if lane:
-            self._lanes[asker] = lane
+        self._served[asker] += 1
+        if not lane:
+            del self._lanes[asker], self._served[asker]
         return task
 
     def __len__(self) -> int:
@@ -489,7 +496,10 @@ class GroundTruthPool:
         The returned function raises ``ItemError`` for the first segment that does not replay.
         """
         total = sum(len(s) for s in segments)
-        budget = max(1, min(CHUNK_STEPS, -(-total // max(1, self.n_workers))))
+        # A small query is one task: split over the workers it would wait for a free worker once
+        # per part, each time behind another asker's task (measured: p99 1.9 s instead of ~0.5 s
+        # beside a large asker); its own work is milliseconds either way.
+        budget = total if total <= CHUNK_STEPS else min(CHUNK_STEPS, -(-total // max(1, self.n_workers)))
         futures = [
             self.submit(GroundTruth.replay_segments, list(segments[a:b]), a) for a, b in _step_chunks(segments, budget)
         ]

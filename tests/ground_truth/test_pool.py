@@ -34,6 +34,17 @@ def test_the_queue_serves_askers_in_turn_and_each_in_order() -> None:
     assert order == ["big-0", "small-0", "big-1", "small-1", "big-2"]
 
 
+def test_an_asker_arriving_while_another_is_served_goes_next() -> None:
+    queue = FairQueue()
+    for i in range(3):
+        queue.put(_task("big", f"big-{i}"))
+    first = queue.take()
+    queue.put(_task("small", "small-0"))  # arrives while big-0 runs
+    second, third = queue.take(), queue.take()
+    assert first is not None and second is not None and third is not None
+    assert [first.args[0], second.args[0], third.args[0]] == ["big-0", "small-0", "big-1"]
+
+
 @pytest.fixture(scope="module")
 def pool() -> Iterator[GroundTruthPool]:
     created = GroundTruthPool(ENV, [], [], n_workers=2, rtol=1e-5, atol=1e-5)
