@@ -201,7 +201,7 @@ class ReturnWindow:
         self._low, self._high = float(initial.min()), float(initial.max())
         self._skip_threshold = skip_threshold
         self._lock = threading.Lock()
-        self._bins = self._make_bins()
+        self._bins = self._make_bins(self._array())
         self.online_count = 0
 
     def bins(self) -> RatingBins:
@@ -216,12 +216,13 @@ class ReturnWindow:
         with self._lock:
             self._returns.extend(returns)
             self.online_count += len(returns)
-            self._follow(len(returns))
-            self._bins = self._make_bins()
+            values = self._array()  # once per update: the window holds up to 10,000 returns
+            self._follow(values, len(returns))
+            self._bins = self._make_bins(values)
 
     def values(self) -> np.ndarray:
         with self._lock:
-            return np.fromiter(self._returns, dtype=np.float64)
+            return self._array()
 
     @property
     def range(self) -> tuple[float, float]:
@@ -247,10 +248,12 @@ class ReturnWindow:
             self._returns.extend(returns.tolist())
             self.online_count = int(online_count)
             self._low, self._high = float(low), float(high)
-            self._bins = self._make_bins()
+            self._bins = self._make_bins(self._array())
 
-    def _follow(self, arrived: int) -> None:
-        values = np.fromiter(self._returns, dtype=np.float64)
+    def _array(self) -> np.ndarray:
+        return np.fromiter(self._returns, dtype=np.float64)
+
+    def _follow(self, values: np.ndarray, arrived: int) -> None:
         low, high = float(values.min()), float(values.max())
         step = self._widening * max(self._high - self._low, 1e-6) * arrived / self._window
         new_low, new_high = max(low, self._low - step), min(high, self._high + step)
@@ -258,9 +261,9 @@ class ReturnWindow:
             new_low, new_high = low, high
         self._low, self._high = new_low, new_high
 
-    def _make_bins(self) -> RatingBins:
+    def _make_bins(self, values: np.ndarray) -> RatingBins:
         low, high = self._low, self._high
-        values = np.clip(np.fromiter(self._returns, dtype=np.float64), low, high)
+        values = np.clip(values, low, high)
         if high <= low:
             high = low + 1e-6
         return RatingBins(

@@ -478,7 +478,7 @@ class GroundTruthPool:
     ) -> Callable[[], list[Rollout]]:
         """Start one expert's rollouts from every start state (in tasks of about ``CHUNK_STEPS``);
         call the result to wait for them."""
-        per_task = max(1, min(MAX_BATCHED_SIMS, CHUNK_STEPS // max(horizon, 1)))
+        per_task = _starts_per_task(horizon)
         futures = [
             self.submit(GroundTruth.expert_rollouts, expert_index, list(starts[a:b]), horizon, a)
             for a, b in _chunks(len(starts), per_task)
@@ -524,7 +524,7 @@ class GroundTruthPool:
 
     def start_random_rollouts(self, starts: Sequence[SimState], horizon: int, seed: int) -> Callable[[], list[Rollout]]:
         """Start random behaviour from each start state (one seed per task: ``seed + first index``)."""
-        per_task = max(1, min(MAX_BATCHED_SIMS, CHUNK_STEPS // max(horizon, 1)))
+        per_task = _starts_per_task(horizon)
         futures = [
             self.submit(GroundTruth.random_rollouts, list(starts[a:b]), horizon, seed + a, a)
             for a, b in _chunks(len(starts), per_task)
@@ -549,6 +549,12 @@ def _gather(futures: Sequence[Future[list[R]]]) -> Callable[[], list[R]]:
         return [item for future in futures for item in future.result()]
 
     return wait
+
+
+def _starts_per_task(horizon: int) -> int:
+    """Rollouts of ``horizon`` steps in one task: about ``CHUNK_STEPS`` steps, at least one, at most
+    one batch of simulators."""
+    return max(1, min(MAX_BATCHED_SIMS, CHUNK_STEPS // max(horizon, 1)))
 
 
 def _chunks(n: int, size: int) -> list[tuple[int, int]]:
