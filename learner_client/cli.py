@@ -18,7 +18,7 @@ from pathlib import Path
 
 from common import settings
 from learner_client.agent.stopping import StoppedEarly, StopRequest
-from learner_client.config import LearnerConfig, RewardSource
+from learner_client.config import LearnerConfig
 from simulation.registry import spec_of
 
 
@@ -100,10 +100,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         except StoppedEarly:
             print(f"learner-client: stopped by {stop.describe()} before the run started", file=sys.stderr)
             return 0
-        if config.reward is RewardSource.LEARNED and not config.connect and not config.listen:
-            print("learner-client: give --connect (or --listen) for the answerers, or use --reward true",
-                  file=sys.stderr)  # fmt: skip
-            return 2
         try:
             validate(config)
         except ValueError as error:

@@ -190,6 +190,14 @@ class LearnerConfig:
     """Zenoh endpoint of the answerers, e.g. tcp/127.0.0.1:7447 (repeatable)."""
     listen: tuple[str, ...] = field(default=(), metadata=option(repeat=True))
     """Zenoh endpoint to listen on (repeatable)."""
+    mode: str | None = None
+    """Zenoh mode: peer, or client of a router (default: the --zenoh-config file's, else peer)."""
+    zenoh_config: Path | None = None
+    """Zenoh's own JSON5 configuration (TLS, user/password, access control), under --connect and --listen
+    (default: $ZENOH_CONFIG, else none)."""
+    answerers: tuple[str, ...] = ()
+    """The answerers whose replies are believed, comma-separated: answerer ids, or zid:<Zenoh id> (default: any).
+    Replies, statuses and shared feedback from any other are refused and logged."""
     namespace: str = "rlhf"
     """Key prefix of the deployment (the answerers' --namespace)."""
     reward_hidden: tuple[int, ...] = (128, 128, 128)

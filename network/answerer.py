@@ -29,7 +29,7 @@ import zenoh
 
 from common import work
 from network.memory import AnswerMemory
-from network.zenoh_config import MSGPACK
+from network.zenoh_config import MSGPACK, zenoh_config
 from protocol import (
     DEFAULT_NAMESPACE,
     QUERY_TYPES,
@@ -66,12 +66,24 @@ class ServiceConfig:
     """This process's id: the last chunk of its keys and the ``answerer`` of its replies."""
     namespace: str = DEFAULT_NAMESPACE
     """Prefix of every key (separates deployments on one network)."""
-    mode: str = "peer"
-    """Zenoh mode: ``peer``, ``client`` (of a router) or ``router``."""
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    """Endpoints to listen on (loopback by default)."""
-    connect: tuple[str, ...] = ()
-    """Endpoints to connect to (e.g. a router)."""
+    mode: str | None = "peer"
+    """Zenoh mode: ``peer``, ``client`` (of a router) or ``router`` (None: ``zenoh_config_file``'s)."""
+    listen: tuple[str, ...] | None = ("tcp/127.0.0.1:7447",)
+    """Endpoints to listen on (loopback by default; None: ``zenoh_config_file``'s)."""
+    connect: tuple[str, ...] | None = ()
+    """Endpoints to connect to, e.g. a router (None: ``zenoh_config_file``'s)."""
+    zenoh_config_file: str | None = None
+    """Zenoh's own JSON5 configuration (TLS, authentication, access control), under the above."""
+
+    def zenoh(self) -> zenoh.Config:
+        """The configuration of this answerer's Zenoh session (``zenoh_config``'s layers)."""
+        return zenoh_config(self.mode, self.listen, self.connect, self.zenoh_config_file)
+
+    def endpoints(self) -> str:
+        """Where the session listens, else where it connects, in words (for the "ready" line)."""
+        config = self.zenoh()
+        found = json.loads(config.get_json("listen/endpoints")) or json.loads(config.get_json("connect/endpoints"))
+        return ", ".join(found) if isinstance(found, list) else json.dumps(found)
     max_pending: int = 64
     """Queries queued or in progress before new ones are answered ``overloaded``."""
     n_threads: int = 8

@@ -7,12 +7,15 @@ finds answerers through their liveliness tokens, reads their status, and picks o
 from __future__ import annotations
 
 import itertools
+import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import cast
 
 import zenoh
 
+from network.trust import TrustedAnswerers, UntrustedAnswererError
 from network.zenoh_config import MSGPACK
 from protocol import (
     AnswererStatus,
@@ -29,6 +32,18 @@ from protocol import (
 from protocol.codec import REPLY_CLASSES as _REPLY_TYPES
 from protocol.messages import check_id
 
+log = logging.getLogger(__name__)
+
+EVERY_REPLY = zenoh.ConsolidationMode.NONE
+"""Replies are not consolidated: Zenoh's default keeps one reply per key, so a second session that
+answers on an answerer's key could hide the real reply instead of being refused beside it."""
+
+
+def replier_zid(reply: zenoh.Reply) -> str | None:
+    """The Zenoh id of the session that sent ``reply`` (None where the network does not say)."""
+    replier = reply.replier_id
+    return None if replier is None else str(replier.zid)
+
 
 class NoAnswererError(RuntimeError):
     """No live answerer serves this feedback type for this environment."""
@@ -43,15 +58,23 @@ class FeedbackClient:
         namespace: key prefix of the deployment.
         asker: this asker's name, sent as the selector's ``asker`` parameter: answerers share their
             work out per asker (``docs/protocol.md`` § 1, § 6.3). None: the anonymous share.
+        trusted: the answerers believed (``network.trust``); others are never picked, and a reply or
+            status from another raises ``UntrustedAnswererError``. None: any.
     """
 
     def __init__(
-        self, session: zenoh.Session, env_id: str, namespace: str = Keys().namespace, asker: str | None = None
+        self,
+        session: zenoh.Session,
+        env_id: str,
+        namespace: str = Keys().namespace,
+        asker: str | None = None,
+        trusted: TrustedAnswerers | None = None,
     ) -> None:
         self.session = session
         self.env_id = env_id
         self.keys = Keys(namespace)
         self.asker = None if asker is None else check_id("asker", asker)
+        self.trusted = trusted
         self._round_robin = itertools.count()
         self._lock = threading.Lock()
         self._serving: dict[FeedbackType, list[str]] | None = None
@@ -64,16 +87,24 @@ class FeedbackClient:
             if reply.ok is None:
                 continue
             answerer = self.keys.answerer_of(str(reply.ok.key_expr))
+            if self.trusted is not None and not self.trusted.admits_id(answerer):
+                continue  # never picked, never asked for its status
             status = self.status(answerer, timeout)
             if status is not None:
                 found[answerer] = status
         return found
 
     def status(self, answerer: str, timeout: float = 2.0) -> AnswererStatus | None:
-        for reply in self.session.get(self.keys.status(self.env_id, answerer), timeout=timeout):
+        """``answerer``'s status; None if it does not answer (or is not trusted: logged)."""
+        key = self.keys.status(self.env_id, answerer)
+        for reply in self.session.get(key, timeout=timeout, consolidation=EVERY_REPLY):
             if reply.ok is not None:
                 message = decode(reply.ok.payload.to_bytes())
                 if isinstance(message, AnswererStatus):
+                    if self.trusted is not None and not self.trusted.admits(message.answerer, replier_zid(reply)):
+                        log.warning("ignored the status of %s from Zenoh id %s: not in the trusted answerers (%s)",
+                                    message.answerer, replier_zid(reply), self.trusted)  # fmt: skip
+                        continue  # another session may claim the same id: the real one may be next
                     return message
         return None
 
@@ -143,10 +174,20 @@ class FeedbackClient:
         """As ``ask``, for already encoded bytes (benchmarks, malformed-input tests)."""
         key = self.keys.query(self.env_id, feedback_type, answerer)
         selector = key if self.asker is None else f"{key}?asker={self.asker}"
-        replies = list(self.session.get(selector, payload=payload, encoding=MSGPACK, timeout=timeout))
+        replies = list(
+            self.session.get(selector, payload=payload, encoding=MSGPACK, timeout=timeout, consolidation=EVERY_REPLY)
+        )
         if not replies:
             raise NoAnswererError(f"nothing answers on {key}")
-        reply = replies[0]
+        refused: list[UntrustedAnswererError] = []
+        for reply in replies:  # one, unless another session answers on the same key
+            try:
+                return self._answer_of(reply, key, answerer, timeout)
+            except UntrustedAnswererError as error:
+                refused.append(error)
+        raise refused[-1]
+
+    def _answer_of(self, reply: zenoh.Reply, key: str, answerer: str, timeout: float) -> Reply | ErrorReply:
         if reply.ok is None:
             error = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "no reply"
             if "Timeout" in error:
@@ -155,4 +196,10 @@ class FeedbackClient:
         message = decode(reply.ok.payload.to_bytes())
         if not isinstance(message, (ErrorReply, *_REPLY_TYPES)):
             raise DecodeError(f"{key} replied with a {type(message).__name__}, not a reply")
-        return message  # type: ignore[return-value]
+        answer = cast("Reply | ErrorReply", message)
+        if self.trusted is not None:
+            # The reply's own name, and the key it was asked on: a trusted name on a rogue's key is a forgery.
+            self.trusted.check(answer.answerer, replier_zid(reply), f"a reply on {key}")
+            if answer.answerer != answerer:
+                raise UntrustedAnswererError(f"a reply on {answerer}'s key names {answer.answerer!r}")
+        return answer

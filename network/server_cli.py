@@ -14,6 +14,7 @@ from collections.abc import Callable
 import zenoh
 
 from network.answerer import ServiceConfig
+from network.zenoh_config import CONFIG_ENV, MODES, default_config_file, endpoints_or_default
 from protocol import DEFAULT_NAMESPACE
 
 EXIT_OK = 0
@@ -40,14 +41,35 @@ def add_network_arguments(parser: argparse.ArgumentParser, *, answerer: str, lis
     network = parser.add_argument_group("network")
     network.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="key prefix of this deployment")
     network.add_argument("--answerer-id", default=None, help=f"this process's id (default: {answerer}-<random>)")
-    network.add_argument("--mode", default="peer", choices=["peer", "client", "router"], help="zenoh mode")
-    network.add_argument(
-        "--listen", action="append", default=None, help=f"endpoint to listen on (repeatable; default {listen})"
-    )
-    network.add_argument(
-        "--connect", action="append", default=[], help="endpoint to connect to (repeatable), e.g. a router's"
-    )
+    add_zenoh_arguments(network, listen=listen)
     network.add_argument("--max-pending", type=int, default=ServiceConfig.max_pending, help=pending_help)
+
+
+def add_zenoh_arguments(
+    parser: argparse._ActionsContainer,
+    *,
+    listen: str | None = None,
+    connect: str | None = None,
+    with_mode: bool = True,
+) -> None:
+    """``--zenoh-config``, ``--mode`` (unless not ``with_mode``), ``--listen`` and ``--connect``, as
+    every command that opens a Zenoh session takes them (``listen``, ``connect``: the command's
+    default endpoint, for the help)."""
+    parser.add_argument(
+        "--zenoh-config", metavar="FILE", default=default_config_file(),
+        help="Zenoh's own JSON5 configuration (TLS, user/password, access control); the options here "
+        f"apply on top, and no multicast scouting unless it says so (default: ${CONFIG_ENV})",
+    )  # fmt: skip
+    if with_mode:
+        parser.add_argument(
+            "--mode", default=None, choices=MODES, help="zenoh mode (default: the config file's, else peer)"
+        )
+    sides = (("--listen", listen, "listen on"), ("--connect", connect, "connect to, e.g. a router's"))
+    for flag, default, what in sides:
+        parser.add_argument(
+            flag, action="append", default=None, metavar="ENDPOINT",
+            help=f"endpoint to {what}, repeatable (default: the config file's, else {default or 'none'})",
+        )  # fmt: skip
 
 
 def service_config_from_args(
@@ -58,8 +80,9 @@ def service_config_from_args(
         answerer_id=args.answerer_id or f"{answerer}-{uuid.uuid4().hex[:8]}",
         namespace=args.namespace,
         mode=args.mode,
-        listen=tuple(args.listen) if args.listen is not None else (listen,),
-        connect=tuple(args.connect),
+        listen=endpoints_or_default(args.listen, args.zenoh_config, "listen", (listen,)),
+        connect=tuple(args.connect) if args.connect is not None else None,
+        zenoh_config_file=args.zenoh_config,
         max_pending=args.max_pending,
         n_threads=ServiceConfig.n_threads if n_threads is None else n_threads,
     )

@@ -17,7 +17,9 @@ from collections.abc import Sequence
 import zenoh
 
 from network.asker import FeedbackClient
-from network.zenoh_config import zenoh_config
+from network.server_cli import add_zenoh_arguments
+from network.trust import TrustedAnswerers
+from network.zenoh_config import endpoints_or_default, zenoh_config
 from protocol import (
     ComparisonQuery,
     CorrectionQuery,
@@ -33,6 +35,9 @@ from protocol import (
     Segment,
 )
 from simulation.segments import random_segments
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+"""Where an oracle listens unless told otherwise."""
 
 
 def one_query_per_type(env_id: str, segments: Sequence[Segment], prefix: str) -> list[Query]:
@@ -80,9 +85,11 @@ def describe(reply: Reply | ErrorReply) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="oracle-ask", description="Ask a running oracle one query of each type.")
     parser.add_argument("--env", required=True)
-    parser.add_argument("--connect", action="append", default=None, help="default tcp/127.0.0.1:7447")
     parser.add_argument("--namespace", default="rlhf")
     parser.add_argument("--answerer", default=None, help="answerer id (default: any live one)")
+    parser.add_argument("--answerers", action="append", default=[],
+                        help="answerer ids (or zid:<Zenoh id>) to believe, comma-separated (default: any)")  # fmt: skip
+    add_zenoh_arguments(parser.add_argument_group("network"), connect=DEFAULT_CONNECT)
     parser.add_argument("--length", type=int, default=50, help="segment length")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--wait", type=float, default=10.0, help="seconds to wait for an answerer to appear")
@@ -93,10 +100,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--parallel", action="store_true", help="send every query at once")
     args = parser.parse_args(argv)
     asked = {FeedbackType(t.strip()) for t in args.types.split(",")} if args.types else set(FeedbackType)
-    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    try:
+        connect = endpoints_or_default(args.connect, args.zenoh_config, "connect", (DEFAULT_CONNECT,))
+        config = zenoh_config(args.mode, args.listen, connect, args.zenoh_config)
+        trusted = TrustedAnswerers.parse(args.answerers)
+    except ValueError as error:
+        print(f"oracle-ask: {error}", file=sys.stderr)
+        return 2
+    where = ", ".join(connect or args.listen or ["the config file's endpoints"])
     segments = random_segments(args.env, 2, args.length, args.seed)
-    with zenoh.open(zenoh_config("peer", connect=connect)) as session:
-        client = FeedbackClient(session, args.env, args.namespace)
+    with zenoh.open(config) as session:
+        client = FeedbackClient(session, args.env, args.namespace, trusted=trusted)
         deadline = time.monotonic() + args.wait
         while True:
             live = client.answerers()
@@ -104,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if answerer in live:
                 break
             if time.monotonic() > deadline:
-                print(f"oracle-ask: no answerer for {args.env} on {', '.join(connect)}", file=sys.stderr)
+                print(f"oracle-ask: no answerer for {args.env} on {where}", file=sys.stderr)
                 return 1
             time.sleep(0.5)
         print(f"asking {answerer} about {args.env} (two random segments of up to {args.length} steps)", flush=True)

@@ -23,7 +23,6 @@ from network.server_cli import (
     run_server,
     service_config_from_args,
 )
-from network.zenoh_config import zenoh_config
 from oracle_server.config import OracleConfig
 
 log = logging.getLogger("oracle_server")
@@ -64,7 +63,7 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
     effective = oracle_config.world.env_state_dir / "oracle_config.toml"
     save_text(effective, settings.to_toml(oracle_config))  # oracle-server --config reads it back
     try:
-        with zenoh.open(zenoh_config(service_config.mode, service_config.listen, service_config.connect)) as session:
+        with zenoh.open(service_config.zenoh()) as session:
             service = AnswererService(oracle, service_config)
             service.start(session)
             log.info(
@@ -73,7 +72,7 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
                 oracle_config.env_id,
                 ", ".join(t.value for t in oracle.feedback_types),
                 service_config.answerer_id,
-                ", ".join(service_config.listen or service_config.connect),
+                service_config.endpoints(),
             )
             try:
                 next_save = time.monotonic() + service_config.status_period_s

@@ -1,9 +1,12 @@
 "use strict";
 // The labelling page: takes the next task from the queue and shows its items one by one, with a
-// view per feedback type. Clips are JPEG sprite sheets played on canvases.
+// view per feedback type. Clips are JPEG sprite sheets played on canvases. While it holds a task it
+// sends a heartbeat, and gives the task back when it closes; the last answer can be undone for a
+// while (the server holds the query's reply until then).
 
 const FPS = 20;
-const state = { task: null, index: null, shownAt: 0, keys: {}, goal: "" };
+const UNDO_MARGIN_S = 1;  // the page's window ends a little before the server's: an undo it offers is not too late
+const state = { task: null, index: null, shownAt: 0, keys: {}, goal: "", undo: null };
 const params = new URLSearchParams(location.search);
 const types = params.get("types") ? params.get("types").split(",") : null;
 
@@ -86,11 +89,75 @@ async function submit(answer) {
   const task = state.task, index = state.index;
   try {
     const result = await api("POST", `/api/tasks/${task.task_id}/items/${index}`,
-      { answer, client_seconds: (performance.now() - state.shownAt) / 1000 });
+      { answer, client_seconds: (performance.now() - state.shownAt) / 1000, undoable: true });
     setError("");
+    offerUndo(task, index, result.undo_s, result.done);
     if (result.done) { await nextTask(); } else { task.answered[index] = true; showItem(result.next_item); }
   } catch (e) { setError(e.message); }
   refreshCounts();
+}
+
+// --- undo -------------------------------------------------------------------------------------
+
+let undoTimer = null;
+function offerUndo(task, index, seconds, done) {
+  clearInterval(undoTimer);
+  const left = seconds - UNDO_MARGIN_S;
+  state.undo = left > 0 ? { taskId: task.task_id, index, until: performance.now() + left * 1000, done } : null;
+  showUndo();
+  if (state.undo) undoTimer = setInterval(showUndo, 1000);
+}
+
+function showUndo() {
+  const box = document.getElementById("undo");
+  const left = state.undo ? Math.ceil((state.undo.until - performance.now()) / 1000) : 0;
+  if (left <= 0) { state.undo = null; box.hidden = true; clearInterval(undoTimer); return; }
+  const what = `item ${state.undo.index + 1} of task ${state.undo.taskId}`;
+  document.getElementById("undo-text").textContent = state.undo.done
+    ? `Answered ${what}: it goes to the learner in ${left} s.` : `Answered ${what}: undo for ${left} s more.`;
+  box.hidden = false;
+}
+
+async function undo() {
+  const last = state.undo;
+  if (!last) return;
+  offerUndo(null, 0, 0, false);
+  try {
+    const task = await api("POST", `/api/tasks/${last.taskId}/items/${last.index}/undo`);
+    clearTimeout(waiting);
+    state.task = task;  // any task the page had taken since went back to the queue
+    startHeartbeat();
+    setError("");
+    showItem(last.index);
+  } catch (e) { setError(e.message); }
+  refreshCounts();
+}
+
+// --- holding the task: heartbeats, and giving it back when the page closes ---------------------
+
+let heartbeat = null;
+function startHeartbeat() {
+  clearInterval(heartbeat);
+  if (state.task) heartbeat = setInterval(beat, state.task.heartbeat_s * 1000);
+}
+
+async function beat() {
+  const task = state.task;
+  if (!task) return;
+  try { await api("POST", `/api/tasks/${task.task_id}/heartbeat`); }
+  catch (e) {
+    if (state.task !== task) return;
+    if (e.status === 401) { location.href = "/"; return; }
+    if (e.status === 403 || e.status === 404) {  // it lapsed and someone took it, or it is gone
+      setError(`Task ${task.task_id} went back to the queue while this page was away: here is the next one.`);
+      await nextTask();
+    }
+  }
+}
+
+function giveBack() {
+  // A beacon still goes out while the page unloads; the answers given so far stay on the server.
+  if (state.task) navigator.sendBeacon(`/api/tasks/${state.task.task_id}/release`);
 }
 
 function setError(text) { document.getElementById("error").textContent = text; }
@@ -258,6 +325,7 @@ async function nextTask() {
   try {
     const { task } = await api("POST", "/api/next", { types });
     state.task = task;
+    startHeartbeat();
     if (!task) {
       document.getElementById("title").textContent = "No query is waiting. This page checks again every 2 s.";
       document.getElementById("hint").textContent = "";
@@ -288,13 +356,20 @@ async function refreshCounts() {
 document.getElementById("skip").addEventListener("click", () => submit(null));
 document.getElementById("release").addEventListener("click", async () => {
   if (state.task) await api("POST", `/api/tasks/${state.task.task_id}/release`).catch((e) => setError(e.message));
+  state.task = null;
   location.href = "/";
 });
+document.getElementById("undo-button").addEventListener("click", undo);
 document.addEventListener("keydown", (event) => {
   if (event.target.tagName === "INPUT" && event.target.type !== "range") return;
+  if (event.key.toLowerCase() === "u" && state.undo) { event.preventDefault(); undo(); return; }
   const action = state.keys[event.key] || state.keys[event.key.toLowerCase()];
   if (action) { event.preventDefault(); action(); }
 });
+window.addEventListener("pagehide", giveBack);
+window.addEventListener("pageshow", (event) => { if (event.persisted) nextTask(); });  // back from the cache: it was given back
+// A tab in the background keeps its task (heartbeats go on, if slower); back in front, say so at once.
+document.addEventListener("visibilitychange", () => { if (document.visibilityState === "visible") beat(); });
 
 setInterval(refreshCounts, 5000);
 refreshCounts().then(nextTask);  // the goal first: every item's hint shows it

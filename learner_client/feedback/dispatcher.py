@@ -26,6 +26,7 @@ import zenoh
 from learner_client.config import QUERY_DEADLINE_S
 from learner_client.feedback.records import FeedbackStore, Origin, QueryStatus
 from network.asker import FeedbackClient, NoAnswererError
+from network.trust import TrustedAnswerers
 from protocol import (
     DecodeError,
     ErrorCode,
@@ -89,6 +90,8 @@ class DispatchStats:
     shared: int = 0
     recovered: int = 0
     """Answers taken from ``feedback/*`` after the direct reply was lost."""
+    refused_records: int = 0
+    """``feedback/*`` records from answerers not trusted (``--answerers``), not used."""
 
 
 class QueryDispatcher:
@@ -103,6 +106,8 @@ class QueryDispatcher:
         share: also use feedback other learners asked for on this environment.
         config: timeouts, the deadline, retries, workers.
         asker: this learner's name towards answerers (their fair shares are per asker).
+        trusted: the answerers believed (``network.trust``): no other is asked, and replies and
+            ``feedback/*`` records from others are refused and logged. None: any.
     """
 
     def __init__(
@@ -115,8 +120,10 @@ class QueryDispatcher:
         share: bool = False,
         config: DispatchConfig = DispatchConfig(),
         asker: str | None = None,
+        trusted: TrustedAnswerers | None = None,
     ) -> None:
-        self.client = FeedbackClient(session, env_id, namespace, asker=asker)
+        self.client = FeedbackClient(session, env_id, namespace, asker=asker, trusted=trusted)
+        self.trusted = trusted
         self.env_id, self.store, self.on_answer, self.share, self.config = env_id, store, on_answer, share, config
         self.stats = DispatchStats()
         self._queue: queue.PriorityQueue[tuple[float, int, Query | None]] = queue.PriorityQueue()
@@ -131,6 +138,7 @@ class QueryDispatcher:
         self._waiting: dict[str, Query] = {}  # backing off before another ask: woken by an answerer coming up
         self._deadline_of: dict[str, float] = {}  # query id -> wall-clock time it fails at
         self._faults: dict[str, int] = {}  # query id -> asks answerers failed (see FAULTS)
+        self._refused_from: set[str] = set()  # untrusted answerers whose records were refused
         self._workers = [
             threading.Thread(target=self._work, name=f"query-worker-{i}", daemon=True) for i in range(config.workers)
         ]
@@ -318,6 +326,16 @@ class QueryDispatcher:
             for per_query in (self._entry_of, self._waiting, self._deadline_of, self._faults):
                 per_query.pop(query_id, None)
 
+    def _refused_record(self, record: FeedbackRecord) -> None:
+        """A record from an answerer not trusted: counted, and logged once per answerer."""
+        with self._lock:
+            self.stats.refused_records += 1
+            first = record.reply.answerer not in self._refused_from
+            self._refused_from.add(record.reply.answerer)
+        if first:
+            log.warning("refused feedback records from %s: not a trusted answerer (%s)",
+                        record.reply.answerer, self.trusted)  # fmt: skip
+
     def _on_record(self, sample: zenoh.Sample) -> None:
         """A ``FeedbackRecord`` on ``feedback/*`` (runs on a Zenoh thread: quick, never raises)."""
         if self._closed.is_set():  # the store may be closed under a late record
@@ -325,6 +343,9 @@ class QueryDispatcher:
         try:
             record = decode(sample.payload.to_bytes())
             if not isinstance(record, FeedbackRecord) or record.env_id != self.env_id:
+                return
+            if self.trusted is not None and not self.trusted.admits_id(record.reply.answerer):
+                self._refused_record(record)
                 return
             status = self.store.status_of(record.query.query_id)
             if status in (QueryStatus.PENDING, QueryStatus.FAILED):  # ours: its direct reply lost or late

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import logging
 import math
 import multiprocessing as mp
@@ -43,7 +44,7 @@ import numpy as np
 import torch
 import zenoh
 
-from learner_client.config import LearnerConfig
+from learner_client.config import LearnerConfig, RewardSource
 from learner_client.feedback.dispatcher import DispatchConfig, QueryDispatcher
 from learner_client.feedback.held_out import HeldOutEvaluation
 from learner_client.feedback.planner import QueryPlanner
@@ -66,7 +67,8 @@ from learner_client.reward.joint import JointReward
 from learner_client.reward.model import RewardNetConfig
 from learner_client.reward.trainer import RewardTrainer, TrainerConfig
 from learner_client.segments import RecordedSegment, SegmentPool, random_rollout_from
-from network.zenoh_config import zenoh_config
+from network.trust import TrustedAnswerers
+from network.zenoh_config import default_config_file, zenoh_config
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS
 
 log = logging.getLogger(__name__)
@@ -86,12 +88,25 @@ EXIT_PARENT_GONE = 3
 HELD_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
+def session_config(config: LearnerConfig) -> zenoh.Config:
+    """The learner's Zenoh session: ``--connect``/``--listen`` over ``--zenoh-config`` (or $ZENOH_CONFIG)."""
+    file = config.zenoh_config or default_config_file()
+    return zenoh_config(config.mode, config.listen or None, config.connect or None, file=file)
+
+
 def validate(config: LearnerConfig) -> None:
     """Check the feedback settings here, with their own message, rather than as a child that exits.
 
     Raises:
-        ValueError: a bad type mix, cost, schedule or query size.
+        ValueError: a bad type mix, cost, schedule or query size, a Zenoh configuration that does
+            not load, no endpoint to reach answerers by, or a bad ``--answerers`` entry.
     """
+    session = session_config(config)
+    reachable = any(json.loads(session.get_json(f"{side}/endpoints")) for side in ("connect", "listen"))
+    if config.reward is RewardSource.LEARNED and not reachable:
+        raise ValueError("give --connect (or --listen, or a --zenoh-config with endpoints) for the answerers, "
+                         "or use --reward true")  # fmt: skip
+    TrustedAnswerers.parse(config.answerers)
     TypeChooser(config.feedback_types, config.type_choice, config.type_mix, config.type_costs)
     config.schedule_for()
     if not 1 <= config.items_per_query <= MAX_ITEMS:
@@ -113,7 +128,7 @@ class _Child:
         # the child's own view, for selection
         self.joint_reward = JointReward(config.combination, config.reward_shift, config.gate_by_validation)
         self.store = FeedbackStore(config.run_dir / "feedback.sqlite")
-        self.session = zenoh.open(zenoh_config("peer", listen=config.listen, connect=config.connect))
+        self.session = zenoh.open(session_config(config))
         self.net_config = RewardNetConfig(hidden=config.reward_hidden, seed=config.seed)
         self.trainer = RewardTrainer(
             config.feedback_types,
@@ -136,6 +151,7 @@ class _Child:
             share=config.share_feedback,
             config=DispatchConfig(timeout_s=config.query_timeout_s, deadline_s=config.query_deadline_s),
             asker=asker_name(config.run_dir),
+            trusted=TrustedAnswerers.parse(config.answerers),
         )
         for query in self.store.pending():
             self.dispatcher.resend(query, item_count(query))

@@ -113,13 +113,13 @@ def test_one_person_per_query_and_leases_that_lapse(
     assert task["type"] == "rating" and len(task["items"]) == 2
     assert bob.call("POST", "/api/next", {})["task"] is None, "nobody else gets a leased query"
     status, body = bob.status_of("GET", f"/api/tasks/{task['task_id']}")
-    assert status == 409 and "ada" in body["detail"]
+    assert status == 403 and "ada" in body["detail"]
     ada.call("POST", f"/api/tasks/{task['task_id']}/items/0", {"answer": 3, "client_seconds": 1.25})
     time.sleep(LEASE_S + 0.5)
     again = take(bob)
     assert again["task_id"] == task["task_id"] and again["next_item"] == 1, "back in the queue, ada's answer kept"
     status, _ = ada.status_of("POST", f"/api/tasks/{task['task_id']}/items/1", {"answer": 4})
-    assert status == 409
+    assert status == 403
     bob.call("POST", f"/api/tasks/{task['task_id']}/items/1", {"answer": None})  # can't tell
     reply = asking.result()
     assert isinstance(reply, p.RatingReply) and reply.ratings == (3, None)

@@ -17,6 +17,7 @@ import zenoh
 import protocol as p
 from learner_client.feedback.dispatcher import QueryDispatcher
 from learner_client.feedback.records import FeedbackStore, Origin, QueryStatus
+from network.trust import TrustedAnswerers
 from tests.support.answerers import ENV, FAST, Answers, ScriptedAnswerer, rating_query, wait_until
 
 
@@ -163,4 +164,36 @@ def test_feedback_records_recover_own_answers_and_share_others(
     finally:
         publisher.undeclare()
         dispatcher.close()
+        store.close()
+
+
+def test_with_trusted_answerers_others_are_never_asked_and_their_records_refused(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    """Issue 15: ``--answerers``. The scripted answerer is live and serves ratings, but only
+    "oracle" is trusted: the query waits for it, and records from "scripted" are not used."""
+    learner, other = sessions
+    answerer = ScriptedAnswerer(other, lambda q, _: p.RatingReply(q.query_id, "scripted", ratings=(1, 1)))
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    answers = Answers()
+    trusted = TrustedAnswerers.parse(["oracle"])
+    dispatcher = QueryDispatcher(learner, ENV, store, answers, share=True, config=FAST, trusted=trusted)
+    publisher = other.declare_publisher(p.Keys().feedback(p.FeedbackType.RATING))
+    try:
+        time.sleep(0.5)
+        dispatcher.submit(rating_query("q-waits"), items=2)
+        own = rating_query("q-lost")
+        store.add_query(own, 2, Origin.OWN)
+        publisher.put(record(own, p.RatingReply("q-lost", "scripted", (9, 9))))  # a forged recovery
+        publisher.put(record(rating_query("q-shared"), p.RatingReply("q-shared", "scripted", (9, 9))))
+        publisher.put(record(rating_query("q-real"), p.RatingReply("q-real", "oracle", (2, 3))))
+        wait_until(lambda: dispatcher.stats.shared == 1 and dispatcher.stats.refused_records == 2)
+        time.sleep(1.0)  # several planning rounds: the untrusted answerer is still never asked
+        assert answerer.calls == 0 and store.status_of("q-waits") is QueryStatus.PENDING
+        assert [q.query_id for q, _ in answers.got] == ["q-real"]
+        assert store.status_of("q-lost") is QueryStatus.PENDING and store.status_of("q-shared") is None
+    finally:
+        publisher.undeclare()
+        dispatcher.close()
+        answerer.close()
         store.close()

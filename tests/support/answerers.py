@@ -1,4 +1,5 @@
-"""A scripted rating answerer on a real Zenoh session, and what the dispatcher and planner tests share."""
+"""A scripted rating answerer and an impostor on real Zenoh sessions, and what the dispatcher and planner
+tests share."""
 
 from __future__ import annotations
 
@@ -51,6 +52,27 @@ class ScriptedAnswerer:
     def close(self) -> None:
         for entity in self._entities:
             entity.undeclare()
+
+
+class Impostor:
+    """A session that claims ``answerer``: its liveliness token, status and rating queryable, and
+    replies with the top rating for every segment."""
+
+    def __init__(self, session: zenoh.Session, answerer: str, env_id: str = ENV) -> None:
+        keys = p.Keys()
+        status = p.AnswererStatus(answerer, env_id, (p.FeedbackType.RATING,), time.time())
+
+        def answer(query: zenoh.Query) -> None:
+            message = p.decode(query.payload.to_bytes())  # type: ignore[union-attr]
+            assert isinstance(message, p.RatingQuery)
+            forged = p.RatingReply(message.query_id, answerer, ratings=tuple(9 for _ in message.segments))
+            query.reply(query.key_expr, p.encode(forged), encoding=MSGPACK)
+
+        self.entities = [
+            session.liveliness().declare_token(keys.alive(env_id, answerer)),
+            session.declare_queryable(keys.status(env_id, answerer), lambda q: q.reply(q.key_expr, p.encode(status))),
+            session.declare_queryable(keys.query(env_id, p.FeedbackType.RATING, answerer), answer),
+        ]
 
 
 class Answers:
