@@ -3,7 +3,7 @@
 Start an answerer first (``oracle-server --env Walker2d-v5 --listen tcp/127.0.0.1:7447``, or the
 labelling front-end), then point the learner at it with ``--connect``. ``--reward true`` runs the
 same agent on the environment's own reward (the baseline; no feedback is asked).
-``learner-client export --run-dir D --out F`` writes the run's answered queries as a dataset;
+``learner-client export --run-dir D --out DIR`` writes the run's labelled data as Parquet (docs/data.md);
 ``learner-client evaluate --run-dir D`` plays the run's final policy on the true reward.
 SIGTERM or Ctrl-C ends a run in order: a checkpoint, the summary, exit code 0; the same command resumes it.
 """
@@ -39,22 +39,28 @@ def config_from(argv: Sequence[str] | None) -> LearnerConfig:
 
 
 def export_main(argv: Sequence[str]) -> int:
-    from learner_client.feedback.records import FeedbackStore
-
-    p = argparse.ArgumentParser(prog="learner-client export", description="write a run's feedback as a dataset")
-    p.add_argument("--run-dir", type=Path, required=True)
-    p.add_argument("--out", type=Path, required=True, help="file of msgpack FeedbackRecord messages")
+    p = argparse.ArgumentParser(
+        prog="learner-client export",
+        description="write a run's labelled data as Parquet: one table per feedback type, segments.parquet, "
+        "queries.parquet, answerers.parquet and run.parquet (docs/data.md)",
+    )
+    p.add_argument("--run-dir", type=Path, required=True, help="the learner's run directory")
+    p.add_argument("--out", type=Path, required=True, help="directory of the Parquet files (created)")
+    p.add_argument("--no-replay", dest="replay", action="store_false",
+                   help="do not replay the segments the learner did not record (demonstrations, corrections, "
+                   "older runs) for their true rewards and next observations")  # fmt: skip
+    p.add_argument("--gamma", type=float, default=None,
+                   help="discount of the true discounted returns (default: the oracle's, from its status, else the "
+                   "environment's expert recipe)")  # fmt: skip
     args = p.parse_args(argv)
-    db = args.run_dir / "feedback.sqlite"
-    if not db.is_file():
-        print(f"learner-client export: no feedback database at {db}", file=sys.stderr)
-        return 2
-    store = FeedbackStore(db)
+    from learner_client.dataset.export import export_run  # imports the simulators: after argument errors
+
     try:
-        n = store.export(args.out)
-    finally:
-        store.close()
-    print(f"wrote {n} feedback records to {args.out}")
+        summary = export_run(args.run_dir, args.out, replay=args.replay, gamma=args.gamma)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"learner-client export: {error}", file=sys.stderr)
+        return 2
+    print(summary.describe())
     return 0
 
 

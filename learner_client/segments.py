@@ -21,15 +21,23 @@ class RecordedSegment:
 
     Attributes:
         segment: observations, actions and start state, as sent to answerers.
-        true_rewards: ``(T,)`` the env's rewards (never sent; for correlation metrics only).
+        true_rewards: ``(T,)`` the env's rewards (never sent; for correlation metrics and the
+            exported dataset only).
         episode_step: the step within its episode where it starts.
         sequence: its number in the pool (set by ``SegmentPool.add``; -1 before).
+        next_observation: ``obs_shape``, the observation after its last action (a trajectory has one
+            more observation than actions); None: not recorded.
+        terminated: whether its last step ended the episode in a terminal state; None: not recorded.
+        truncated: whether its last step hit the episode's time limit; None: not recorded.
     """
 
     segment: Segment
     true_rewards: np.ndarray
     episode_step: int
     sequence: int = -1
+    next_observation: np.ndarray | None = None
+    terminated: bool | None = None
+    truncated: bool | None = None
 
 
 class SegmentPool:

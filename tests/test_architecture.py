@@ -81,10 +81,12 @@ LEARNER_PARTS: dict[str, set[str]] = {
     "reward": {"reward", "config", "segments"},
     "feedback": {"feedback", "reward", "config", "segments", "messages"},
     "agent": {"agent", "reward", "config", "segments", "messages", "feedback.process"},
+    "dataset": {"dataset", "config", "feedback.records", "feedback.answer_labels"},
 }
 """Inside the learner: the agent's process and the feedback process share only the reward models,
 the configuration, the recorded segments and the messages; the agent holds the feedback process's
-handle (``feedback.process.FeedbackSide``), never its parts."""
+handle (``feedback.process.FeedbackSide``), never its parts. The export (``dataset/``) reads a
+finished run's query log, never a live process."""
 
 
 def _learner_imports(part: str) -> list[tuple[str, str]]:

@@ -109,13 +109,14 @@ class RecordingEnv(gym.Env[np.ndarray, Any]):
             self._rewards.append(reward)
             ended = terminated or truncated
             if len(self._actions) == self.segment_length or (ended and len(self._actions) >= self.min_length):
-                self._emit()
+                self._emit(obs, terminated, truncated)
         if terminated or truncated:
             self._start = None  # a shorter remainder is dropped
         self._obs = obs
         return self._policy_obs(), reward, terminated, truncated, {}
 
-    def _emit(self) -> None:
+    def _emit(self, next_obs: np.ndarray, terminated: bool, truncated: bool) -> None:
+        """Send the segment just completed; ``next_obs`` is the observation after its last action."""
         assert self._start is not None
         start, self._start = self._start, None
         try:
@@ -124,7 +125,9 @@ class RecordingEnv(gym.Env[np.ndarray, Any]):
             self.invalid_segments += 1
             log.warning("dropped a segment the protocol refuses: %s", error)
             return
-        self.sink(RecordedSegment(segment, np.asarray(self._rewards), self._start_t))
+        recorded = RecordedSegment(segment, np.asarray(self._rewards), self._start_t, next_observation=next_obs,
+                                   terminated=terminated, truncated=truncated)  # fmt: skip
+        self.sink(recorded)
 
     def _policy_obs(self) -> np.ndarray:
         return self._obs.astype(self.observation_space.dtype, copy=False)  # type: ignore[arg-type]

@@ -32,6 +32,9 @@ from protocol.kinds import KINDS
 
 log = logging.getLogger(__name__)
 
+STATUS_EVERY_S = 60.0
+"""How often the answerers' status is logged in the run's database (one short ask of each)."""
+
 
 class QueryPlanner:
     """Keeps the asked items on schedule, within ``max_in_flight`` unanswered queries.
@@ -74,6 +77,7 @@ class QueryPlanner:
         self._rng = np.random.default_rng(seed)
         self._cache = PredictionCache()
         self._asked_segments: set[int] = set()
+        self._status_kept_at: float | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="query-planner", daemon=True)
@@ -151,9 +155,22 @@ class QueryPlanner:
             if not items:
                 break
             query = build_query(uuid.uuid4().hex[:16], self.env_id, feedback_type, items)
+            self.dispatcher.store.add_recordings(query, items)  # true rewards and next observations, for the export
             self.dispatcher.submit(query, len(items))
             self._asked_segments.update(s.sequence for item in items for s in item)
             self._asked += len(items)
             self.asked_per_type[feedback_type] += len(items)
             sent += 1
+        if available:
+            self._keep_answerer_status()
         return sent
+
+    def _keep_answerer_status(self) -> None:
+        """Log the answerers' status (teacher settings, rating bins) every ``STATUS_EVERY_S``: the
+        exported dataset's metadata; the bins move as an oracle sees more returns."""
+        now = time.monotonic()
+        if self._status_kept_at is not None and now - self._status_kept_at < STATUS_EVERY_S:
+            return
+        self._status_kept_at = now
+        for status in self.dispatcher.client.answerers(timeout=2.0).values():
+            self.dispatcher.store.add_answerer_status(status)

@@ -9,16 +9,12 @@ from __future__ import annotations
 import csv
 import json
 import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 import protocol as p
-from learner_client.feedback.records import read_export
 from network.zenoh_config import free_port
-from tests.support import TEST_ENV
 from tests.support.learners import run_learner
 from tests.support.servers import ServerProcess
 
@@ -74,22 +70,6 @@ def test_a_resumed_run_does_not_ask_again(first_run: Path, oracle: ServerProcess
     assert summary["timesteps"] >= 10_000
     assert summary["asked_items"] <= 120
     assert sum(summary["feedback"].values()) >= 1
-
-
-def test_export_writes_feedback_records(first_run: Path) -> None:
-    out = first_run.parent / "feedback.msgpack"
-    result = subprocess.run(
-        [sys.executable, "-m", "learner_client.cli", "export", "--run-dir", str(first_run), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert result.returncode == 0, result.stderr
-    records = list(read_export(out))
-    answered = [r for r in queries(first_run) if r["status"] == "answered"]
-    assert len(records) == len(answered) > 0
-    assert all(isinstance(r, p.FeedbackRecord) and r.env_id == TEST_ENV for r in records)
-    assert {r.query.query_id for r in records} == {r["query_id"] for r in answered}
 
 
 def test_no_oracle_does_not_stall_or_crash(tmp_path: Path) -> None:

@@ -1,7 +1,9 @@
-"""The run's query log: states of a query, shared feedback, resuming, and the exported dataset."""
+"""The run's query log: states of a query, shared feedback, resuming, labels as columns, the
+migration of a database in the old layout, and what the learner records beside its queries."""
 
 from __future__ import annotations
 
+import sqlite3
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -9,15 +11,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from learner_client.feedback.records import FeedbackStore, Origin, QueryStatus, item_count, read_export
+from learner_client.feedback.records import LAYOUT_VERSION, FeedbackStore, Origin, QueryStatus, item_count
+from learner_client.segments import RecordedSegment
 from protocol import (
+    AnswererStatus,
     Backend,
+    ClusterDescription,
     ComparisonQuery,
     ComparisonReply,
+    Correction,
     CorrectionQuery,
+    CorrectionReply,
     DemonstrationQuery,
+    DemonstrationReply,
+    Description,
     DescriptionQuery,
+    DescriptionReply,
+    DescriptivePreference,
     DescriptivePreferenceQuery,
+    DescriptivePreferenceReply,
     FeedbackRecord,
     FeedbackType,
     Message,
@@ -25,9 +37,9 @@ from protocol import (
     Query,
     RatingQuery,
     RatingReply,
+    Reply,
     Segment,
     SimState,
-    decode,
     encode,
 )
 
@@ -177,40 +189,6 @@ def test_a_reopened_store_resumes_where_it_stopped(tmp_path: Path) -> None:
         resumed.close()
 
 
-def test_export_writes_protocol_feedback_records(store: FeedbackStore, tmp_path: Path) -> None:
-    own = _rating_query("own")
-    store.add_query(own, items=2)
-    store.add_query(_rating_query("unanswered"), items=2)
-    own_reply = RatingReply("own", "oracle-1", ratings=(2, None))
-    store.answered(own_reply, latency_s=0.125)
-    shared_query = _comparison_query("shared", n=1)
-    shared_reply = ComparisonReply("shared", "oracle-2", preferences=(Preference.EQUAL,))
-    # answered_at later than now: exports follow arrival order, the shared one second
-    store.add_shared(FeedbackRecord(ENV, shared_query, shared_reply, answered_at=4_000_000_000.0, latency_s=0.5))
-
-    path = tmp_path / "dataset.msgpack"
-    assert store.export(path) == 2
-    records = list(read_export(path))
-    assert [type(r) for r in records] == [FeedbackRecord, FeedbackRecord]
-    first, second = records
-    assert first.env_id == ENV and _same(first.query, own) and _same(first.reply, own_reply)
-    assert first.latency_s == 0.125 and first.answered_at > 1e9
-    assert _same(second.query, shared_query) and _same(second.reply, shared_reply)
-    assert second.answered_at == 4_000_000_000.0 and second.latency_s == 0.5
-    # Each record is one protocol message: the file is exactly their encodings, back to back.
-    assert path.read_bytes() == encode(first) + encode(second)
-    assert all(_same(decode(encode(r)), r) for r in records)
-
-
-def test_an_empty_export_and_a_file_of_other_messages(store: FeedbackStore, tmp_path: Path) -> None:
-    empty = tmp_path / "empty.msgpack"
-    assert store.export(empty) == 0 and list(read_export(empty)) == []
-    queries = tmp_path / "queries.msgpack"
-    queries.write_bytes(encode(_rating_query("q")))
-    with pytest.raises(ValueError, match="RatingQuery, not feedback records"):
-        list(read_export(queries))
-
-
 def test_concurrent_writers_lose_nothing(store: FeedbackStore) -> None:
     """The agent's planner, the dispatcher's workers and Zenoh's callback thread share one store."""
 
@@ -245,3 +223,193 @@ def test_item_count_of_every_query_type() -> None:
         DescriptivePreferenceQuery("f", ENV, pairs=((segments[0], segments[1]), (segments[1], segments[2]))),
     ]
     assert [item_count(q) for q in queries] == [3, 1, 2, 1, 3, 2]
+
+
+# --- labels as columns, the old layout, recordings and statuses ---------------------------------
+
+_OLD_LAYOUT = """
+CREATE TABLE IF NOT EXISTS queries (
+    query_id TEXT PRIMARY KEY,
+    feedback_type TEXT NOT NULL,
+    items INTEGER NOT NULL,
+    origin TEXT NOT NULL,
+    status TEXT NOT NULL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    created_at REAL NOT NULL,
+    answered_at REAL,
+    answerer TEXT,
+    latency_s REAL,
+    error TEXT,
+    query BLOB NOT NULL,
+    reply BLOB
+);
+CREATE INDEX IF NOT EXISTS queries_status ON queries (status);
+"""
+"""The layout of every feedback.sqlite written before labels were columns (user_version 0)."""
+
+
+def _description(reward: float) -> Description:
+    clusters = (
+        ClusterDescription(0, np.zeros(3), np.zeros(2), reward=reward, size=3),
+        ClusterDescription(2, np.ones(3), np.ones(2), reward=-1.0, size=5),
+    )
+    return Description.from_clusters(np.array([0, 2, 2, 0]), clusters)
+
+
+def _every_type() -> list[tuple[Query, Reply]]:
+    """One answered query of each type, each with a skipped item (or a correction that found none)."""
+    s = [_segment(i) for i in range(6)]
+    first, second = _description(0.5), _description(2.0)
+    return [
+        (RatingQuery("r", ENV, segments=(s[0], s[1])), RatingReply("r", "o", ratings=(7, None))),
+        (ComparisonQuery("c", ENV, pairs=((s[0], s[1]), (s[2], s[3]))),
+         ComparisonReply("c", "o", preferences=(Preference.FIRST, None))),
+        (DemonstrationQuery("d", ENV, starts=(s[0].start, s[1].start), horizon=4),
+         DemonstrationReply("d", "o", demonstrations=(_segment(9, length=3), None))),
+        (CorrectionQuery("k", ENV, segments=(s[0], s[1], s[2])),
+         CorrectionReply("k", "o", corrections=(Correction(_segment(8)), Correction(None), None))),
+        (DescriptionQuery("e", ENV, segments=(s[4], s[5])), DescriptionReply("e", "o", descriptions=(first, None))),
+        (DescriptivePreferenceQuery("f", ENV, pairs=((s[4], s[5]),)),
+         DescriptivePreferenceReply("f", "o", preferences=(DescriptivePreference(Preference.SECOND, first, second),))),
+    ]  # fmt: skip
+
+
+EXPECTED_LABELS = [  # query_id, item, type, skipped, rating, preference, found, steps, reward, second_reward
+    ("c", 0, "comparison", 0, None, "first", None, None, None, None),
+    ("c", 1, "comparison", 1, None, None, None, None, None, None),
+    ("d", 0, "demonstration", 0, None, None, None, 3, None, None),
+    ("d", 1, "demonstration", 1, None, None, None, None, None, None),
+    ("e", 0, "description", 0, None, None, None, None, _description(0.5).reward, None),
+    ("e", 1, "description", 1, None, None, None, None, None, None),
+    ("f", 0, "descriptive_preference", 0, None, "second", None, None, _description(0.5).reward,
+     _description(2.0).reward),
+    ("k", 0, "correction", 0, None, None, 1, 4, None, None),
+    ("k", 1, "correction", 0, None, None, 0, None, None, None),
+    ("k", 2, "correction", 1, None, None, None, None, None, None),
+    ("r", 0, "rating", 0, 7, None, None, None, None, None),
+    ("r", 1, "rating", 1, None, None, None, None, None, None),
+]  # fmt: skip
+
+
+def _labels(path: Path) -> list[tuple[object, ...]]:
+    """The labels table, read as any SQLite client reads it."""
+    with sqlite3.connect(path) as db:
+        return db.execute(
+            "SELECT query_id, item, feedback_type, skipped, rating, preference, found, steps, reward, second_reward"
+            " FROM labels ORDER BY query_id, item"
+        ).fetchall()
+
+
+def test_the_labels_of_every_type_are_columns(store: FeedbackStore) -> None:
+    assert _description(0.5).reward == pytest.approx(-0.25)  # the region's mean over its pairs
+    for query, reply in _every_type():
+        store.add_query(query, item_count(query))
+        assert store.answered(reply, latency_s=0.1)
+    assert _labels(store.path) == EXPECTED_LABELS
+    # a duplicate answer changes nothing, a shared query brings its labels
+    assert not store.answered(RatingReply("r", "o", ratings=(1, 1)), latency_s=0.1)
+    shared = FeedbackRecord(ENV, _rating_query("s", n=1), RatingReply("s", "other", ratings=(4,)), 1.0, 0.2)
+    assert store.add_shared(shared)
+    assert _labels(store.path) == sorted([*EXPECTED_LABELS, ("s", 0, "rating", 0, 4, None, None, None, None, None)])
+
+
+def test_a_database_in_the_old_layout_is_migrated_and_stays_readable(tmp_path: Path) -> None:
+    path = tmp_path / "feedback.sqlite"
+    with sqlite3.connect(path) as db:  # written as every run before labels were columns wrote it
+        db.executescript(_OLD_LAYOUT)
+        for n, (query, reply) in enumerate(_every_type()):
+            db.execute(
+                "INSERT INTO queries (query_id, feedback_type, items, origin, status, attempts, created_at,"
+                " answered_at, answerer, latency_s, query, reply) VALUES (?, ?, ?, 'own', 'answered', 1, ?, ?, ?, ?,"
+                " ?, ?)",
+                (query.query_id, query.feedback_type.value, item_count(query), 100.0 + n, 200.0 + n, reply.answerer,
+                 0.5, encode(query), encode(reply)),
+            )  # fmt: skip
+        db.execute(
+            "INSERT INTO queries (query_id, feedback_type, items, origin, status, created_at, query)"
+            " VALUES ('p', 'rating', 2, 'own', 'pending', 300.0, ?)",
+            (encode(_rating_query("p")),),
+        )
+        columns_before = db.execute("PRAGMA table_info(queries)").fetchall()
+        assert db.execute("PRAGMA user_version").fetchone() == (0,)
+
+    store = FeedbackStore(path)
+    try:
+        assert _labels(path) == EXPECTED_LABELS  # filled from the stored replies
+        assert [a.query.query_id for a in store.answers()] == ["r", "c", "d", "k", "e", "f"]
+        assert all(_same(a.reply, reply) for a, (_, reply) in zip(store.answers(), _every_type(), strict=True))
+        assert [q.query_id for q in store.pending()] == ["p"]  # a resumed old run re-sends it
+        assert store.answered(RatingReply("p", "o", ratings=(2, 3)), latency_s=0.1)
+        assert ("p", 1, "rating", 0, 3, None, None, None, None, None) in _labels(path)
+    finally:
+        store.close()
+    with sqlite3.connect(path) as db:
+        assert db.execute("PRAGMA user_version").fetchone() == (LAYOUT_VERSION,)
+        assert db.execute("PRAGMA table_info(queries)").fetchall() == columns_before  # older code reads it as before
+    FeedbackStore(path).close()  # opening it again migrates nothing twice
+    assert len(_labels(path)) == len(EXPECTED_LABELS) + 2
+
+
+def test_a_database_of_a_newer_layout_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "feedback.sqlite"
+    with sqlite3.connect(path) as db:
+        db.execute(f"PRAGMA user_version = {LAYOUT_VERSION + 1}")
+    with pytest.raises(ValueError, match=f"layout {LAYOUT_VERSION + 1}; this learner knows layouts up to"):
+        FeedbackStore(path)
+
+
+def _recorded(seed: int, ended: bool = False) -> RecordedSegment:
+    segment = _segment(seed)
+    rewards = np.arange(len(segment), dtype=np.float64) + seed
+    return RecordedSegment(segment, rewards, episode_step=seed + 3, next_observation=np.full(3, seed / 7),
+                           terminated=ended, truncated=False)  # fmt: skip
+
+
+def test_recordings_are_kept_per_item_and_side(store: FeedbackStore) -> None:
+    items = [(_recorded(1), _recorded(2, ended=True)), (_recorded(3), _recorded(4))]
+    query = ComparisonQuery("c", ENV, pairs=tuple((a.segment, b.segment) for a, b in items))
+    store.add_recordings(query, items)
+    demonstration = DemonstrationQuery("d", ENV, starts=(items[0][0].segment.start,), horizon=4)
+    store.add_recordings(demonstration, [(items[0][0],)])  # asks about a start state: nothing to keep
+    kept = store.recordings()
+    assert sorted(kept) == [("c", 0, 0), ("c", 0, 1), ("c", 1, 0), ("c", 1, 1)]
+    for item, pair in enumerate(items):
+        for side, recorded in enumerate(pair):
+            recording = kept[("c", item, side)]
+            assert recording.episode_step == recorded.episode_step
+            np.testing.assert_array_equal(recording.true_rewards, recorded.true_rewards)
+            np.testing.assert_array_equal(recording.next_observation, recorded.next_observation)  # type: ignore[arg-type]
+            assert recording.terminated is recorded.terminated and recording.truncated is False
+    with sqlite3.connect(store.path) as db:  # plain SQL reads them too
+        row = db.execute(
+            "SELECT true_return, json_extract(true_rewards, '$[1]'), json_array_length(next_observation), terminated"
+            " FROM recordings WHERE query_id = 'c' AND item = 0 AND side = 1"
+        ).fetchone()
+    assert row == (float(items[0][1].true_rewards.sum()), 3.0, 3, 1)
+
+
+def test_answerer_statuses_are_kept_as_read(store: FeedbackStore) -> None:
+    details = {"beta": 0.1, "gamma": 0.99, "rating_edges": [1.0, 2.5], "answered": {"rating": 3},
+               "workers": np.int64(2)}  # fmt: skip
+    status = AnswererStatus("oracle-1", ENV, (FeedbackType.RATING, FeedbackType.COMPARISON), 1_700_000_000.0, details)
+    store.add_answerer_status(status, seen_at=1_700_000_010.0)
+    store.add_answerer_status(AnswererStatus("oracle-1", ENV, (FeedbackType.RATING,), 1.0), seen_at=1_700_000_070.0)
+    first, second = store.answerer_statuses()
+    assert first.seen_at == 1_700_000_010.0 and second.seen_at == 1_700_000_070.0
+    assert first.status == AnswererStatus("oracle-1", ENV, status.feedback_types, 1_700_000_000.0,
+                                          {**details, "workers": 2})  # fmt: skip
+    with sqlite3.connect(store.path) as db:
+        assert db.execute("SELECT json_extract(details, '$.beta') FROM answerer_status").fetchall() == [(0.1,), (None,)]
+
+
+def test_the_query_log_lists_every_query_without_its_bytes(store: FeedbackStore) -> None:
+    store.add_query(_rating_query("a"), items=2)
+    store.add_query(_rating_query("b"), items=2)
+    store.attempted("b", "TimeoutError")
+    store.answered(RatingReply("a", "oracle", ratings=(1, 2)), latency_s=0.25)
+    a, b = store.query_log()
+    assert (a.query_id, a.status, a.answerer, a.latency_s, a.items) == ("a", QueryStatus.ANSWERED, "oracle", 0.25, 2)
+    assert (b.query_id, b.status, b.attempts, b.error) == ("b", QueryStatus.PENDING, 1, "TimeoutError")
+    assert b.answered_at is None and b.latency_s is None
+    (answered,) = store.answers()
+    assert answered.latency_s == 0.25 and answered.answered_at == a.answered_at
