@@ -14,165 +14,19 @@ separate processes (one per core); ``--evaluate-only`` then picks the ensemble f
 from __future__ import annotations
 
 import argparse
-import fcntl
 import json
 import sys
-import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
-import torch
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
-from experts.loading import ALGORITHMS, load_expert, load_vec_normalize, normalization_path
+from experts.loading import load_expert
 from experts.recipes import ExpertRecipe, load_recipes
-from experts.training import Checkpoints, save_expert
+from experts.training import RunBusy, RunMismatch, copy_expert, train_seed
 from simulation.registry import make_env
-
-
-def _venv(recipe: ExpertRecipe, seed: int) -> VecEnv:
-    venv: VecEnv = DummyVecEnv([_env_factory(recipe.env_id, seed + i) for i in range(recipe.n_envs)])
-    venv.seed(seed)
-    if recipe.normalize_observations or recipe.normalize_reward:
-        venv = VecNormalize(
-            venv, norm_obs=recipe.normalize_observations, norm_reward=recipe.normalize_reward, gamma=recipe.gamma
-        )
-    return venv
-
-
-def _env_factory(env_id: str, seed: int) -> Callable[[], gym.Env[Any, Any]]:
-    return lambda: make_env(env_id, seed=seed)
-
-
-def _restore_normalization(venv: VecEnv, checkpoint: Path) -> None:
-    load_vec_normalize(venv, normalization_path(checkpoint))
-
-
-REPLAY_BUFFER = "replay_buffer.pkl"
-"""Where an off-policy seed stopped by the time limit keeps its replay buffer for the next run."""
-
-
-class RunMismatch(Exception):
-    """A seed's run directory holds checkpoints of another algorithm than the recipe's."""
-
-
-class RunBusy(Exception):
-    """Another process is training this seed (two would overwrite each other's checkpoints and buffer)."""
-
-
-@contextmanager
-def _run_lock(run_dir: Path) -> Iterator[None]:
-    """Hold ``run_dir/.lock`` while training: a second process on the same seed is refused, not raced.
-    The OS drops the lock when its process dies, so a killed run never leaves a stale one."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with (run_dir / ".lock").open("w") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            busy = f"{run_dir} is being trained by another process; wait for it or train another --seed"
-            raise RunBusy(busy) from None
-        yield
-
-
-def train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
-    """Train one seed to ``recipe.timesteps`` or the time limit; return its final model."""
-    with _run_lock(run_dir):
-        return _train_seed(recipe, seed, run_dir, time_limit_s, progress_bar)
-
-
-def _train_seed(recipe: ExpertRecipe, seed: int, run_dir: Path, time_limit_s: float, progress_bar: bool) -> Path:
-    final = run_dir / "final.zip"
-    previous = _training_record(run_dir)
-    if final.is_file() and not previous.get("stopped_by_time_limit", False):
-        print(f"  seed {seed}: done already ({final})")
-        return final
-    torch.set_num_threads(1)  # 2-5x faster than 2 threads on this machine at these sizes
-    venv = _venv(recipe, seed)
-    checkpoints = sorted((run_dir / "checkpoints").glob("step_*.zip"))
-    algorithm = ALGORITHMS[recipe.algorithm]
-    buffer_path = run_dir / REPLAY_BUFFER
-    if checkpoints:
-
-        def mismatch(why: object) -> RunMismatch:
-            venv.close()
-            return RunMismatch(
-                f"{run_dir}: cannot continue {checkpoints[-1].name} with the recipe's {recipe.algorithm.upper()} "
-                f"({why}); it was trained with another recipe. Move {run_dir.parent.parent} aside to start afresh."
-            )
-
-        trained_with = previous.get("algorithm", recipe.algorithm)  # runs before it was recorded: try
-        if trained_with != recipe.algorithm:
-            raise mismatch(f"its training.json says {trained_with.upper()}")
-        try:
-            model = algorithm.load(checkpoints[-1], env=venv, device="cpu")
-        except Exception as error:  # SB3 says e.g. "'ActorCriticPolicy' object has no attribute 'actor'"
-            raise mismatch(error) from None
-        _restore_normalization(venv, checkpoints[-1])
-        print(f"  seed {seed}: resuming from {checkpoints[-1].name} ({model.num_timesteps:,} steps)")
-        if isinstance(model, OffPolicyAlgorithm) and buffer_path.is_file():
-            model.load_replay_buffer(buffer_path)  # SAC goes on learning from what it saw, not from scratch
-    else:
-        model = algorithm(  # type: ignore[call-arg]
-            "MlpPolicy",
-            venv,
-            gamma=recipe.gamma,
-            seed=seed,
-            device="cpu",
-            verbose=0,
-            policy_kwargs=recipe.sb3_policy_kwargs(),
-            **recipe.algorithm_kwargs,
-        )
-    remaining = recipe.timesteps - model.num_timesteps
-
-    def report(steps: int, rate: float) -> None:
-        print(f"  seed {seed}: checkpoint at {steps:,} steps ({rate:.0f} steps/s)", flush=True)
-
-    callback = Checkpoints(
-        run_dir / "checkpoints",
-        max(recipe.timesteps // 10, 1),
-        "step",
-        time.time() + time_limit_s,
-        report=None if progress_bar else report,  # a log without a progress bar still shows progress
-    )
-    started = time.perf_counter()
-    if remaining > 0:
-        model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False, progress_bar=progress_bar)
-    save_expert(model, run_dir / "checkpoints" / f"step_{model.num_timesteps:09d}.zip")
-    if isinstance(model, OffPolicyAlgorithm):
-        if callback.stopped_by_deadline:
-            # SB3's own (pickled) format: a local training file beside the checkpoints, never shipped.
-            model.save_replay_buffer(buffer_path)
-        else:
-            buffer_path.unlink(missing_ok=True)  # done: the buffer (up to GBs) is not needed any more
-    if callback.stopped_by_deadline:
-        print(f"  seed {seed}: stopped by the time limit at {model.num_timesteps:,} steps; rerun to continue")
-    save_expert(model, final)
-    (run_dir / "training.json").write_text(
-        json.dumps(
-            {
-                "algorithm": recipe.algorithm,
-                "timesteps": int(model.num_timesteps),
-                "wall_s": float(previous.get("wall_s", 0.0)) + time.perf_counter() - started,
-                "stopped_by_time_limit": callback.stopped_by_deadline,
-            },
-            indent=2,
-        )
-    )
-    venv.close()
-    return final
-
-
-def _training_record(run_dir: Path) -> dict[str, Any]:
-    """What the last run of this seed wrote (steps, wall time summed over resumes, time-limited)."""
-    path = run_dir / "training.json"
-    return dict(json.loads(path.read_text())) if path.is_file() else {}
-
 
 EVALUATION_SEED = 10_000
 """Seed k's evaluation episodes start at ``EVALUATION_SEED + k``, far from the training seeds; the
@@ -308,9 +162,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         stale.unlink()
     for seed in kept:
         run_dir = env_dir / "runs" / f"seed{seed}"
-        _copy_expert(run_dir / "final.zip", ensemble_dir / f"{recipe.algorithm}_seed{seed}.zip")
+        copy_expert(run_dir / "final.zip", ensemble_dir / f"{recipe.algorithm}_seed{seed}.zip")
         for checkpoint in sorted((run_dir / "checkpoints").glob("step_*.zip")):
-            _copy_expert(checkpoint, ensemble_dir / "checkpoints" / f"seed{seed}_{checkpoint.name}")
+            copy_expert(checkpoint, ensemble_dir / "checkpoints" / f"seed{seed}_{checkpoint.name}")
     record = {
         "env_id": args.env,
         "algorithm": recipe.algorithm,
@@ -342,14 +196,6 @@ def _summary(evaluation: Evaluation) -> str:
     if evaluation.crash_rate is not None:
         text += f", crashed {evaluation.crash_rate:.0%}"
     return text
-
-
-def _copy_expert(source: Path, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_bytes(source.read_bytes())
-    stats = normalization_path(source)
-    if stats.is_file():
-        normalization_path(target).write_bytes(stats.read_bytes())
 
 
 if __name__ == "__main__":

@@ -13,8 +13,9 @@ from stable_baselines3 import SAC
 from experts.loading import ExpertFiles, load_expert
 from experts.model_card import main as model_card
 from experts.recipes import load_recipes
-from experts.train import REPLAY_BUFFER, RunMismatch, _run_lock, evaluate, train_seed
+from experts.train import evaluate
 from experts.train import main as train_experts
+from experts.training import REPLAY_BUFFER, RunMismatch, _run_lock, train_seed
 from tests.support import TEST_ENV
 
 NORMALIZED_ENV = "Walker2d-v5"
