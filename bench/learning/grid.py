@@ -118,19 +118,14 @@ def _spawn(command: Sequence[str], log: Path) -> subprocess.Popen[bytes]:
 
 
 def _stop(process: subprocess.Popen[bytes], grace_s: float = STOP_GRACE_S) -> None:
-    """SIGTERM the process's group, SIGKILL it after ``grace_s``."""
+    """Stop a cell's process as every server is stopped (``network.processes.stop``: SIGTERM, then
+    its group killed if it or its children outlive ``grace_s``); never raises."""
+    from network import processes
+
     with _children_lock:
         _children.discard(process)
-    for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, sig)
-        try:
-            process.wait(timeout=wait_s)
-            break
-        except subprocess.TimeoutExpired:
-            continue
-    with contextlib.suppress(ProcessLookupError):  # children the group leader left behind
-        os.killpg(process.pid, signal.SIGKILL)
+    with contextlib.suppress(processes.ServerDidNotStop):
+        processes.stop(process, grace_s)
 
 
 def stop_all_children() -> None:
