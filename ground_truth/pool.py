@@ -49,6 +49,9 @@ R = TypeVar("R")
 MAX_BATCHED_SIMS = 32
 """Most simulators one worker steps in lockstep for one policy (bounds its memory)."""
 
+COUNT_EVERY = 100
+"""Calibration steps between two updates of the pool's collected-steps count (its progress lines)."""
+
 
 @dataclass(frozen=True)
 class EnvInfo:
@@ -89,12 +92,21 @@ class GroundTruth:
         expert_paths: expert checkpoints, loaded now.
         checkpoint_paths: further checkpoints, loaded only to collect calibration data.
         rtol, atol: tolerance of the observation check during replay.
+        collected: a shared count (``multiprocessing.Value``) that ``collect`` adds its steps to, as it
+            goes, for progress lines (None: none).
     """
 
     def __init__(
-        self, env_id: str, expert_paths: Sequence[Path], checkpoint_paths: Sequence[Path], rtol: float, atol: float
+        self,
+        env_id: str,
+        expert_paths: Sequence[Path],
+        checkpoint_paths: Sequence[Path],
+        rtol: float,
+        atol: float,
+        collected: Any = None,
     ) -> None:
         self.env_id = env_id
+        self.collected = collected
         self._sims: list[Simulator] = [make_simulator(env_id)]
         self.experts: list[Expert] = [load_expert(path) for path in expert_paths]
         self.checkpoint_paths = list(checkpoint_paths)
@@ -182,7 +194,9 @@ class GroundTruth:
             act = lambda obs: expert.act(obs[None])[0]  # noqa: E731
         obs = sim.reset(seed=seed)
         observations, actions, rewards, ends = [], [], [], []
-        for _ in range(steps):
+        for step in range(steps):
+            if self.collected is not None and step and step % COUNT_EVERY == 0:
+                self._count(COUNT_EVERY)
             action = act(obs)
             observations.append(obs)
             actions.append(action)
@@ -192,6 +206,8 @@ class GroundTruth:
             if terminated or truncated:
                 obs = sim.reset()
         ends[-1] = True
+        if self.collected is not None:
+            self._count(steps - (steps - 1) // COUNT_EVERY * COUNT_EVERY)
         return Trajectory(
             source=source,
             observations=np.stack(observations),
@@ -199,6 +215,10 @@ class GroundTruth:
             rewards=np.asarray(rewards),
             episode_ends=np.asarray(ends),
         )
+
+    def _count(self, steps: int) -> None:
+        with self.collected.get_lock():
+            self.collected.value += steps
 
 
 def error_code(error: Exception) -> ErrorCode:
@@ -218,14 +238,16 @@ PARENT_POLL_S = 0.5
 """How often a worker checks that the oracle that started it is alive."""
 
 
-def _init_worker(env_id: str, expert_paths: list[Path], checkpoint_paths: list[Path], rtol: float, atol: float) -> None:
+def _init_worker(
+    env_id: str, expert_paths: list[Path], checkpoint_paths: list[Path], rtol: float, atol: float, collected: Any
+) -> None:
     global _WORKER
     _exit_with_parent(os.getppid())
     import torch
 
     torch.set_num_threads(1)  # as fast or faster at these sizes, and leaves cores to other workers
     ThreadpoolController().limit(limits=1)  # numpy's BLAS too: its idle threads would spin on them
-    _WORKER = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol)
+    _WORKER = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol, collected)
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -346,7 +368,9 @@ class GroundTruthPool:
         """Times a broken process pool was replaced."""
         self.dropped = 0
         """Queued tasks dropped unrun because their query had ended (refused, failed)."""
-        self._initargs = (env_id, list(expert_paths), list(checkpoint_paths), rtol, atol)
+        self._collected = multiprocessing.get_context("spawn").Value("q", 0)
+        """Calibration steps collected so far, by every worker (shared memory: ``collected_steps``)."""
+        self._initargs = (env_id, list(expert_paths), list(checkpoint_paths), rtol, atol, self._collected)
         self._lock = threading.Lock()  # the queue, the running count and the executor
         self._local: GroundTruth | None = None
         self._executor: ProcessPoolExecutor | None = None
@@ -354,7 +378,7 @@ class GroundTruthPool:
         self._running = 0
         self._closed = False
         if n_workers == 0:
-            self._local = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol)
+            self._local = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol, self._collected)
         else:
             self._executor = self._new_executor()
         self.info: EnvInfo = self.submit(GroundTruth.info).result()
@@ -484,6 +508,10 @@ class GroundTruthPool:
             for a, b in _chunks(len(starts), per_task)
         ]
         return _gather(futures)
+
+    def collected_steps(self) -> int:
+        """Calibration steps collected so far (by ``collect``, all workers together; a retried task's twice)."""
+        return int(self._collected.value)
 
     def collect(self, policy_path: Path | None, steps: int, seed: int) -> Future[Trajectory]:
         """Start collecting a calibration policy's steps (random actions for None)."""

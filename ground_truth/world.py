@@ -22,6 +22,7 @@ from ground_truth.clusters import ClusterModel, StateActionClusters
 from ground_truth.config import WorldConfig
 from ground_truth.plausibility import Plausibility
 from ground_truth.pool import EnvInfo, GroundTruthPool
+from ground_truth.progress import ProgressReport
 from protocol import (
     ACTING_TYPES,
     AnswerError,
@@ -52,25 +53,41 @@ class World:
         calibration: the calibration set.
         fresh_calibration: whether the calibration set was built now (state kept on top of an
             older one is stale).
+        progress: where the progress lines of the clustering go.
     """
 
     def __init__(
-        self, config: WorldConfig, pool: GroundTruthPool, calibration: CalibrationSet, *, fresh_calibration: bool
+        self,
+        config: WorldConfig,
+        pool: GroundTruthPool,
+        calibration: CalibrationSet,
+        *,
+        fresh_calibration: bool,
+        progress: Callable[[str], None] = log.info,
     ) -> None:
         self.config = config
         self.pool = pool
         self.calibration = calibration
         self.fresh_calibration = fresh_calibration
-        self.clusters = StateActionClusters(
-            calibration.observations,
-            calibration.actions,
-            calibration.rewards,
-            n_clusters=config.n_clusters,
-            buffer_size=config.cluster_buffer,
-            refit_every=config.refit_every,
-            seed=config.seed,
-            path=config.env_state_dir / CLUSTERS_FILE,
+        path = config.env_state_dir / CLUSTERS_FILE
+        pairs = len(calibration.rewards)
+        what = (
+            f"clusters: loading {path}"
+            if path.is_file()
+            else f"clusters: fitting {min(config.n_clusters, pairs):,} k-means clusters to {pairs:,} calibration "
+            "(state, action) pairs"
         )
+        with ProgressReport(progress, what):
+            self.clusters = StateActionClusters(
+                calibration.observations,
+                calibration.actions,
+                calibration.rewards,
+                n_clusters=config.n_clusters,
+                buffer_size=config.cluster_buffer,
+                refit_every=config.refit_every,
+                seed=config.seed,
+                path=path,
+            )
         self.clusters.start()
         self.plausibility = Plausibility.from_steps(calibration.observations, calibration.rewards)
         self.implausible_segments = 0
@@ -86,11 +103,14 @@ class World:
     def create(cls, config: WorldConfig, *, progress: Callable[[str], None] = log.info) -> World:
         """Start the workers, load or build the calibration set, and make the world."""
         files = ExpertFiles.find(config.expert_dir, config.env_id)
-        pool = GroundTruthPool(config.env_id, files.experts, files.checkpoints, n_workers=config.n_workers,
-                               rtol=config.replay_rtol, atol=config.replay_atol)  # fmt: skip
+        workers = f"{config.n_workers} simulation workers" if config.n_workers else "the simulator (inline)"
+        experts = f"{len(files.experts)} experts" if files.experts else "no experts"
+        with ProgressReport(progress, f"starting {workers} with {experts} of {config.env_id}"):
+            pool = GroundTruthPool(config.env_id, files.experts, files.checkpoints, n_workers=config.n_workers,
+                                   rtol=config.replay_rtol, atol=config.replay_atol)  # fmt: skip
         try:
             calibration, fresh = load_or_build_calibration(config, pool, files, progress)
-            world = cls(config, pool, calibration, fresh_calibration=fresh)
+            world = cls(config, pool, calibration, fresh_calibration=fresh, progress=progress)
         except BaseException:
             pool.close()
             raise
@@ -287,9 +307,14 @@ def load_or_build_calibration(
         progress("calibration: experts or settings changed, rebuilding")
     (config.env_state_dir / CLUSTERS_FILE).unlink(missing_ok=True)
     sources: list[Path | None] = [*files.checkpoints, *files.experts, None]
-    progress(f"calibration: collecting {config.calibration_steps} steps from each of {len(sources)} policies")
-    futures = [pool.collect(source, config.calibration_steps, config.seed + i) for i, source in enumerate(sources)]
-    trajectories = [future.result() for future in futures]
+    progress(f"calibration: collecting {config.calibration_steps:,} steps from each of {len(sources)} policies "
+             f"({len(files.checkpoints)} checkpoints, {len(files.experts)} experts, random actions)")  # fmt: skip
+    already = pool.collected_steps()
+    done = lambda: pool.collected_steps() - already  # noqa: E731
+    total = config.calibration_steps * len(sources)
+    with ProgressReport(progress, "calibrating the rating bins", total=total, unit="steps", done=done):
+        futures = [pool.collect(source, config.calibration_steps, config.seed + i) for i, source in enumerate(sources)]
+        trajectories = [future.result() for future in futures]
     calibration = build_calibration_set(
         trajectories,
         segment_length=config.segment_length,

@@ -23,6 +23,11 @@ true reward gave 382 at 200k steps. A positive shift means being alive is worth 
 is under all ten environments' own rewards; in the others (no termination) it changes nothing."""
 
 
+LOG_INTERVAL = 2048
+"""Environment steps between log rows by default: a 20k-step run writes 10 rows, 1M steps 489 (one row per
+PPO update would be 3 rows for 20k steps of 4 x 2048-step rollouts)."""
+
+
 QUERY_DEADLINE_S = 3600.0
 """How long an unanswered query is asked again before it fails. Long, so that an oracle's restart
 or outage costs only latency (a failed query's items would be asked anew, about other segments);
@@ -135,7 +140,8 @@ class LearnerConfig:
     algorithm: str = "ppo"
     """ppo or sac, with the environment's expert recipe as its settings."""
     total_timesteps: int = field(default=100_000, metadata=option(flag="--timesteps"))
-    """Environment steps of the run."""
+    """Environment steps of the run, exactly (PPO's last rollout is cut to the steps left); all environments step
+    together, so a count that is not a multiple of --n-envs ends at the next multiple."""
     seed: int = 0
     """Seed of the agent, the environments and the query choices."""
     run_dir: Path = Path("runs/learner")
@@ -204,10 +210,17 @@ class LearnerConfig:
     """Hidden layer widths of each type's reward MLP, comma-separated."""
     reward_round_s: float = field(default=10.0, metadata=option(flag="--reward-round-seconds"))
     """Seconds between reward-model training rounds (at most)."""
+    log_interval: int = LOG_INTERVAL
+    """Environment steps between rows of logs/progress.csv and TensorBoard (SB3's own log_interval counts PPO
+    updates, or SAC episodes: this counts steps, the plots' x-axis, for both)."""
     checkpoint_every: int = 50_000
     """Steps between checkpoints a crashed or stopped run resumes from."""
     progress_bar: bool = field(default=True, metadata=option(negate="--no-progress"))
     """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        if self.log_interval < 1:
+            raise ValueError(f"--log-interval is in environment steps, at least 1, got {self.log_interval}")
 
     def schedule_for(self) -> FeedbackSchedule:
         return FeedbackSchedule(self.budget, self.total_timesteps, self.initial_fraction, self.schedule)

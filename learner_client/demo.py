@@ -6,24 +6,105 @@
 3. ``learner-client`` trains PPO against reward models learned from the six feedback types
    it asks the oracle for (uncertainty-driven type choice, a small budget).
 4. The same PPO on the true reward, same seed and steps: the baseline.
-5. A summary of both, and a plot of their learning curves.
+5. A summary of both beside the experts' and random actions' returns, and a plot of their learning curves.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
 import sys
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+from experts.loading import ExpertFiles
+from experts.model_card import ensemble_and_paper_means
 from experts.training import add_demo_expert_arguments, demo_experts
-from learner_client.agent.run import run_learner
+from learner_client.agent.run import RunSummary, run_learner
 from learner_client.agent.stopping import StopRequest
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.plots import plot_runs
 from network.processes import oracle_command, spawn, stop_and_report, wait_until_answering
 from network.zenoh_config import free_port
+
+REFERENCE_EPISODES = 5
+"""Episodes of random actions (and of each expert) played when the experts' ``evaluation.json`` has no scores."""
+REFERENCE_SEED = 10_000
+"""Their first episode's seed (``oracle-train-experts`` evaluates from the same)."""
+
+
+@dataclass(frozen=True)
+class ReferenceReturns:
+    """Undiscounted episode returns on the true reward to read the agents' beside (None: unknown).
+
+    Attributes:
+        expert: the experts' mean return; ``expert_source`` says whose and over which episodes.
+        random: uniformly random actions' mean return; ``random_source`` likewise.
+    """
+
+    expert: float | None
+    expert_source: str
+    random: float | None
+    random_source: str
+
+
+def reference_returns(env_id: str, expert_dir: Path | None, episodes: int = REFERENCE_EPISODES) -> ReferenceReturns:
+    """The experts' and random actions' returns: from the experts' ``evaluation.json`` (what
+    ``oracle-train-experts`` measured and ``oracle-model-card`` shows) where it has them, else
+    ``episodes`` played now (deterministic expert actions)."""
+    from experts.train import evaluate  # imports SB3 and the simulators
+
+    record_path = None if expert_dir is None else expert_dir / env_id / "evaluation.json"
+    record = json.loads(record_path.read_text()) if record_path is not None and record_path.is_file() else {}
+    expert, expert_source = None, "no expert"
+    if record.get("kept"):
+        expert, _ = ensemble_and_paper_means(record)
+        expert_source = (f"{len(record['kept'])} experts' mean, {record['episodes']} deterministic episodes each, "
+                         f"from {record_path}")  # fmt: skip
+    else:
+        experts = ExpertFiles.find(expert_dir, env_id).experts
+        if experts:
+            means = [evaluate(path, env_id, episodes, seed=REFERENCE_SEED).mean for path in experts]
+            expert = statistics.fmean(means)
+            expert_source = f"{len(experts)} experts' mean, {episodes} deterministic episodes each, played now"
+    if record.get("random"):
+        scores = record["random"]
+        random, random_source = float(scores["mean"]), f"{len(scores['returns'])} episodes, from {record_path}"
+    else:
+        random = evaluate(None, env_id, episodes, seed=REFERENCE_SEED).mean
+        random_source = f"{episodes} episodes, played now"
+    return ReferenceReturns(expert, expert_source, random, random_source)
+
+
+def summary_text(env_id: str, learned: RunSummary, true: RunSummary | None, references: ReferenceReturns) -> str:
+    """The demo's closing summary: both runs, then their returns beside the experts' and random actions'."""
+    lines = ["", learned.describe()]
+    if true is not None:
+        lines.append(true.describe())
+    rows = [
+        ("agent on the learned reward", learned.final_return, "its true return, last 20 training episodes"),
+        *([("agent on the true reward", true.final_return, "last 20 training episodes")] if true is not None else []),
+        ("expert", references.expert, references.expert_source),
+        ("random actions", references.random, references.random_source),
+    ]
+    width = max(len(name) for name, _, _ in rows)
+    lines += ["", f"returns on {env_id} (true reward, undiscounted, per episode):"]
+    for name, value, source in rows:
+        shown = f"{value:>10,.1f}" if value is not None else f"{'n/a':>10}"
+        lines.append(f"  {name:<{width}} {shown}  ({source})")
+    if true is not None and learned.final_return is not None and true.final_return:
+        return_ratio = learned.final_return / true.final_return
+        speed_ratio = learned.steps_per_s / true.steps_per_s if true.steps_per_s else float("nan")
+        lines.append(
+            f"\nlearned-reward return / true-reward return: {return_ratio:.2f}; steps/s ratio: {speed_ratio:.2f}"
+        )
+        if return_ratio < 0.5:
+            lines.append("the learned reward taught less than half of what the true reward did in this run: see the "
+                         "per-type correlations and validation qualities above, and "
+                         "bench/results/learning/diagnosis.md")  # fmt: skip
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -76,15 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.run_dir / "learning_curves.png",
         f"{args.env}, PPO, {args.timesteps:,} steps",
     )
-    print("\n" + learned_summary.describe())
-    print(true_summary.describe())
-    if learned_summary.final_return is not None and true_summary.final_return:
-        return_ratio = learned_summary.final_return / true_summary.final_return
-        speed_ratio = learned_summary.steps_per_s / true_summary.steps_per_s
-        print(f"\nlearned-reward return / true-reward return: {return_ratio:.2f}; steps/s ratio: {speed_ratio:.2f}")
-        if return_ratio < 0.5:
-            print("the learned reward taught less than half of what the true reward did in this run: see the per-type "
-                  "correlations and validation qualities above, and bench/results/learning/diagnosis.md")  # fmt: skip
+    print(summary_text(args.env, learned_summary, true_summary, reference_returns(args.env, args.expert_dir)))
     print(f"plot: {plot}")
     return 0 if stopped else 1
 

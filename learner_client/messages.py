@@ -2,8 +2,9 @@
 
 Agent process -> feedback process: ``NewSegment`` (each recorded segment), ``StepReached`` (where
 training is), ``Stop``. Feedback process -> agent process: ``Ready`` (its Zenoh session is open),
-``ModelMessage`` (each newly trained set of reward models), ``FeedbackStats`` (its counters) and
-``Finished`` (its last message). They are pickled through ``multiprocessing`` pipes on this machine
+``ModelMessage`` (each newly trained set of reward models), ``FeedbackStats`` (its counters, the
+latest training round's losses and the type choices since the last ``FeedbackStats``: ``TypeChoiceMade``)
+and ``Finished`` (its last message). They are pickled through ``multiprocessing`` pipes on this machine
 only; nothing pickled ever crosses the network.
 """
 
@@ -84,6 +85,30 @@ class ModelMessage:
     """Each trained type's weight from its validation quality (None: all alike)."""
 
 
+@dataclass(frozen=True)
+class TypeChoiceMade:
+    """One query's feedback type as the planner chose it, and what the choice weighed (types by name).
+
+    Attributes:
+        step: the agent's step the query was planned at.
+        chosen: the type asked for.
+        items: items in the query.
+        reason: why it (``selection.TypeDecision.reason``: highest score, untrained first, in turn, drawn).
+        uncertainties: each available type's uncertainty, in units of its own running std (inf: no model yet).
+        weights: what multiplied each uncertainty in its score (its gate over its cost; under mix, its
+            draw probability; none under round robin and random).
+        scores: uncertainty x weight (the uncertainty choice: the highest is chosen).
+    """
+
+    step: int
+    chosen: str
+    items: int
+    reason: str
+    uncertainties: dict[str, float] = field(default_factory=dict)
+    weights: dict[str, float] = field(default_factory=dict)
+    scores: dict[str, float] = field(default_factory=dict)
+
+
 @dataclass
 class FeedbackStats:
     """The child's counters, child -> agent, for logging and the summary."""
@@ -109,6 +134,18 @@ class FeedbackStats:
     rejected: int = 0
     planning_s: float = 0.0
     """Time the planner spent choosing types and segments and building queries."""
+    chosen: dict[str, int] = field(default_factory=dict)
+    """Queries per type as chosen by the planner in this process (a resumed run counts from 0)."""
+    choices: tuple[TypeChoiceMade, ...] = ()
+    """The type choices made since the previous ``FeedbackStats`` (the agent's side keeps them all)."""
+    train_loss: dict[str, float] = field(default_factory=dict)
+    """Each type's mean training loss over the last epoch of the latest training round."""
+    validation_loss: dict[str, float] = field(default_factory=dict)
+    """Each type's best loss on its held-out items in the latest round (types with enough items)."""
+    epochs: dict[str, int] = field(default_factory=dict)
+    """Epochs each type trained in the latest round."""
+    round_seconds: float = 0.0
+    """Wall time of the latest training round."""
 
 
 def save_model_message(message: ModelMessage, path: Path) -> None:

@@ -59,6 +59,8 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
     # Workers are spawned before the Zenoh session opens: a process forked after it opens can hang.
     from oracle_server.oracle import Oracle  # imports torch and SB3: not needed for --help or bad options
 
+    log.info("starting %s for %s: simulation workers and experts, calibration, clusters (each says how far it is)",
+             service_config.answerer_id, oracle_config.env_id)  # fmt: skip
     oracle = Oracle.create(oracle_config, service_config.answerer_id)
     effective = oracle_config.world.env_state_dir / "oracle_config.toml"
     save_text(effective, settings.to_toml(oracle_config))  # oracle-server --config reads it back

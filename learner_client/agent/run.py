@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +28,11 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 from common import settings
-from experts.loading import ALGORITHMS, load_vec_normalize, save_vec_normalize
+from experts.loading import ALGORITHMS as ALGORITHMS  # re-exported: evaluation and bench load runs with it
+from experts.loading import load_vec_normalize, save_vec_normalize
 from experts.recipes import load_recipes
-from learner_client.agent.callback import FeedbackCallback
+from learner_client.agent.algorithms import algorithm_class
+from learner_client.agent.callback import FeedbackCallback, HParamValue, RunLog
 from learner_client.agent.envs import LearnedRewardVecEnv, RecordingEnv
 from learner_client.agent.stopping import FEEDBACK_STOP_S, StopRequest
 from learner_client.config import LearnerConfig, RewardSource
@@ -50,13 +54,17 @@ class RunSummary:
     algorithm: str
     reward: str
     timesteps: int
+    """Environment steps the agent took (``--timesteps``, to a multiple of ``n_envs``; fewer if stopped)."""
     wall_s: float
     steps_per_s: float
     final_return: float | None
     """Mean true return of the last 20 finished episodes."""
     feedback: dict[str, int] = field(default_factory=dict)
-    """Labelled items per type."""
+    """Training items per type (a description trains one per cluster its segment touches)."""
     unlabelled: dict[str, int] = field(default_factory=dict)
+    """Answered items per type that carried no label (skipped; corrections that found nothing better)."""
+    asked_per_type: dict[str, int] = field(default_factory=dict)
+    """Items asked per type (segments, pairs or start states), answered or not."""
     asked_items: int = 0
     failed_queries: int = 0
     reward_correlation: dict[str, float] = field(default_factory=dict)
@@ -68,6 +76,8 @@ class RunSummary:
     wait_s: float = 0.0
     """Agent-thread time blocked on the feedback side (waking the planner, the model swap lock)."""
     reward_versions: int = 0
+    unanswered_queries: int = 0
+    """Queries still unanswered at the end (they stay pending in the query log; a resumed run asks them again)."""
 
     def describe(self) -> str:
         lines = [
@@ -76,11 +86,7 @@ class RunSummary:
             + (f"{self.final_return:.1f}" if self.final_return is not None else "n/a (no finished episode)"),
         ]
         if self.reward == RewardSource.LEARNED:
-            per_type = ", ".join(f"{t} {n}" for t, n in self.feedback.items())
-            lines.append(
-                f"  training items: {per_type} (a description gives one per cluster; {self.asked_items} feedback "
-                f"items asked, {self.failed_queries} queries failed)"
-            )
+            lines.extend(self._feedback_lines())
             corr = self.reward_correlation
             if corr:
                 lines.append(
@@ -97,6 +103,21 @@ class RunSummary:
                 f"reward scoring {self.overhead_s:.1f} s; {self.reward_versions} reward models published"
             )
         return "\n".join(lines)
+
+    def _feedback_lines(self) -> list[str]:
+        """Items asked and training items per type, and why the two differ."""
+        per_type = []
+        for t in dict.fromkeys([*self.asked_per_type, *self.feedback]):
+            unlabelled = self.unlabelled.get(t, 0)
+            per_type.append(f"{t} {self.asked_per_type.get(t, 0)} -> {self.feedback.get(t, 0)}"
+                            + (f" ({unlabelled} unlabelled)" if unlabelled else ""))  # fmt: skip
+        unanswered = f", {self.unanswered_queries} queries unanswered" if self.unanswered_queries else ""
+        return [
+            f"  feedback, items asked -> training items: {', '.join(per_type)}",
+            f"    ({self.asked_items} items asked, {self.failed_queries} queries failed{unanswered}; an answered item "
+            "trains one item, a description one per cluster its segment touches, and an unlabelled one none: "
+            "skipped, or a correction that found nothing better)",
+        ]
 
     def _per_type(self) -> str:
         corr, quality = self.reward_correlation, self.reward_quality
@@ -172,7 +193,7 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
         if config.algorithm == "ppo"
         else inner
     )
-    algorithm = ALGORITHMS[config.algorithm]
+    algorithm = algorithm_class(config.algorithm)
     checkpoint = run_dir / "agent.zip"
     if checkpoint.is_file():
         model = algorithm.load(checkpoint, env=env, device="cpu")
@@ -185,6 +206,8 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
     saver = _Checkpoint(run_dir, config.checkpoint_every, env)
     callbacks: list[BaseCallback] = [saver, _StopWhenRequested(stop)]
     feedback: FeedbackCallback | None = None
+    metrics = ["rollout/ep_rew_mean", *(["rollout/learned_ep_rew_mean", "reward/corr_segment"] if learned else [])]
+    run_log = RunLog(config.log_interval, hparams(config, kwargs), metrics)
     remaining = config.total_timesteps - model.num_timesteps
 
     finished = threading.Event()
@@ -201,15 +224,17 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
                 side.publish(load_model_message(run_dir / REWARD_MODELS_FILE))
             side.start(cancelled=lambda: stop.requested)
             sink.target = side.add_segment
-            feedback = FeedbackCallback(side, joint_reward, reward_env)
+            feedback = FeedbackCallback(side, joint_reward, reward_env, choices_path=run_dir / "logs" / "choices.csv")
             callbacks.append(feedback)
+            run_log.extra.append(feedback.log_metrics)
             _stop_alongside(side, stop, until=finished)
         # -- training, until its end or a stop request
         started = time.perf_counter()  # after the feedback process's start-up: steps/s is the agent's
         if remaining > 0 and not stop.requested:
             model.learn(
-                remaining, callback=CallbackList(callbacks), reset_num_timesteps=False,
-                progress_bar=config.progress_bar,
+                remaining, callback=CallbackList([*callbacks, run_log]),
+                log_interval=None,  # type: ignore[arg-type]  # SB3 takes None (no rows of its own): run_log's
+                reset_num_timesteps=False, progress_bar=config.progress_bar,
             )  # fmt: skip
         remaining = int(model.num_timesteps) - (config.total_timesteps - remaining)  # steps taken (fewer if stopped)
         wall_s = time.perf_counter() - started
@@ -221,12 +246,38 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
         saver.save()
         if side is not None:
             side.stop(deadline=feedback_deadline)
+        if feedback is not None:
+            feedback.write_choices()  # those made after the last log row
         return _summarise(config, model, wall_s, remaining, feedback)
     finally:
         finished.set()
         if side is not None:
             side.stop(deadline=feedback_deadline)
         env.close()
+
+
+def hparams(config: LearnerConfig, algorithm_kwargs: dict[str, Any]) -> dict[str, HParamValue]:
+    """The run's settings as TensorBoard hparams: every ``LearnerConfig`` field, and the algorithm's
+    settings from the recipe (``algorithm.<name>``), as numbers, booleans or text."""
+    settings_of_run = {f.name: getattr(config, f.name) for f in fields(config)}
+    settings_of_run.update({f"algorithm.{k}": v for k, v in algorithm_kwargs.items() if k != "policy_kwargs"})
+    return {name: _hparam_value(value) for name, value in settings_of_run.items()}
+
+
+def _hparam_value(value: object) -> HParamValue:
+    if isinstance(value, Enum):
+        return str(value.value)
+    if isinstance(value, bool | int | str):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(value)
+    if value is None:
+        return "none"
+    if isinstance(value, dict):
+        return ",".join(f"{_hparam_value(k)}={_hparam_value(v)}" for k, v in value.items()) or "none"
+    if isinstance(value, tuple | list):
+        return ",".join(str(_hparam_value(v)) for v in value) or "none"
+    return str(value)
 
 
 def _stop_alongside(side: FeedbackSide, stop: StopRequest, until: threading.Event, poll_s: float = 0.1) -> None:
@@ -302,7 +353,9 @@ def _summarise(
         stats = feedback.side.stats
         summary.feedback = dict(stats.counts)
         summary.unlabelled = dict(stats.unlabelled)
+        summary.asked_per_type = dict(stats.asked_per_type)
         summary.asked_items = stats.asked_items
+        summary.unanswered_queries = stats.in_flight
         summary.failed_queries = stats.failed_queries
         summary.reward_correlation = dict(stats.correlation)
         summary.reward_quality = dict(stats.quality)

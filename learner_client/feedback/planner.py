@@ -11,6 +11,8 @@ import logging
 import threading
 import time
 import uuid
+from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,6 +23,7 @@ from learner_client.feedback.selection import (
     PredictionCache,
     SegmentChoice,
     TypeChooser,
+    TypeDecision,
     build_query,
     select_items,
     type_uncertainties,
@@ -34,6 +37,15 @@ log = logging.getLogger(__name__)
 
 STATUS_EVERY_S = 60.0
 """How often the answerers' status is logged in the run's database (one short ask of each)."""
+
+
+@dataclass(frozen=True)
+class PlannedQuery:
+    """A query the planner sent: the agent's step when it was planned, and the type choice behind it."""
+
+    step: int
+    items: int
+    decision: TypeDecision
 
 
 class QueryPlanner:
@@ -71,6 +83,10 @@ class QueryPlanner:
         self.segment_choice, self.items_per_query, self.max_in_flight = segment_choice, items_per_query, max_in_flight
         self.dispatcher, self.joint_reward = dispatcher, joint_reward
         self.asked_per_type: dict[FeedbackType, int] = dict.fromkeys(chooser.types, 0)
+        self.planned: deque[PlannedQuery] = deque(maxlen=10_000)
+        """The queries sent and their type choices, oldest first, until taken (``take_planned``)."""
+        self.chosen_per_type: dict[FeedbackType, int] = dict.fromkeys(chooser.types, 0)
+        """Queries sent per type (``asked_per_type`` counts their items)."""
         self.planning_s = 0.0
         self._asked = already_asked
         self._step = 0
@@ -96,6 +112,15 @@ class QueryPlanner:
         """The agent has taken ``step`` steps (cheap: called from the training loop)."""
         self._step = step
         self._wake.set()
+
+    def take_planned(self) -> list[PlannedQuery]:
+        """The queries planned since the last call (safe beside the planning thread)."""
+        taken = []
+        while True:
+            try:
+                taken.append(self.planned.popleft())
+            except IndexError:  # empty (another thread may have taken the last one meanwhile)
+                return taken
 
     def asked_items(self) -> int:
         """Items asked and not failed (failed queries give their budget back)."""
@@ -160,6 +185,9 @@ class QueryPlanner:
             self._asked_segments.update(s.sequence for item in items for s in item)
             self._asked += len(items)
             self.asked_per_type[feedback_type] += len(items)
+            self.chosen_per_type[feedback_type] += 1
+            if self.chooser.last is not None:
+                self.planned.append(PlannedQuery(step, len(items), self.chooser.last))
             sent += 1
         if available:
             self._keep_answerer_status()

@@ -47,7 +47,7 @@ import zenoh
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.feedback.dispatcher import DispatchConfig, QueryDispatcher
 from learner_client.feedback.held_out import HeldOutEvaluation
-from learner_client.feedback.planner import QueryPlanner
+from learner_client.feedback.planner import PlannedQuery, QueryPlanner
 from learner_client.feedback.records import FeedbackStore, QueryStatus, item_count
 from learner_client.feedback.selection import TypeChooser
 from learner_client.messages import (
@@ -61,6 +61,7 @@ from learner_client.messages import (
     StepReached,
     Stop,
     ToFeedback,
+    TypeChoiceMade,
     snapshot_from,
 )
 from learner_client.reward.joint import JointReward
@@ -155,7 +156,8 @@ class _Child:
         )
         for query in self.store.pending():
             self.dispatcher.resend(query, item_count(query))
-        already = sum(n for (_, status), n in self.store.counts().items() if status is not QueryStatus.FAILED)
+        asked_before = {key: n for key, n in self.store.counts().items() if key[1] is not QueryStatus.FAILED}
+        already = sum(asked_before.values())
         chooser = TypeChooser(
             config.feedback_types, config.type_choice, config.type_mix, config.type_costs, seed=config.seed
         )
@@ -172,6 +174,9 @@ class _Child:
             already_asked=already,
             seed=config.seed,
         )
+        for (feedback_type, _), n in asked_before.items():  # items asked per type, across a resume
+            if feedback_type in self.planner.asked_per_type:
+                self.planner.asked_per_type[feedback_type] += n
         self.evaluation = HeldOutEvaluation(self.joint_reward, self.pool.held_out_snapshot)
         self.trainer.after_publish.append(self.evaluation)
         self.trainer.after_publish.append(self._send_model)
@@ -199,8 +204,11 @@ class _Child:
         self.outbox.put(self.stats())
 
     def stats(self) -> FeedbackStats:
+        """The counters, the latest training round and the type choices made since the last call."""
         d = self.dispatcher.stats
         latencies = np.asarray(d.latencies_s[-500:]) * 1e3
+        choices = tuple(_choice_message(planned) for planned in self.planner.take_planned())
+        latest = self.trainer.latest_round
         return FeedbackStats(
             counts={t.value: n for t, n in self.trainer.counts().items()},
             unlabelled={t.value: ds.unlabelled for t, ds in self.trainer.datasets.items()},
@@ -221,6 +229,12 @@ class _Child:
             rounds=len(self.trainer.rounds),
             rejected=self.trainer.rejected,
             planning_s=self.planner.planning_s,
+            chosen={t.value: n for t, n in self.planner.chosen_per_type.items()},
+            choices=choices,
+            train_loss={} if latest is None else {t.value: v for t, v in latest.train_loss.items()},
+            validation_loss={} if latest is None else {t.value: v for t, v in latest.validation_loss.items()},
+            epochs={} if latest is None else {t.value: n for t, n in latest.epochs.items()},
+            round_seconds=0.0 if latest is None else latest.seconds,
         )
 
     def run(self, inbox: Any, terminated: _Terminated) -> None:
@@ -262,6 +276,19 @@ class _Child:
         self.session.close()
         self.store.close()
         self.outbox.put(Finished())
+
+
+def _choice_message(planned: PlannedQuery) -> TypeChoiceMade:
+    decision = planned.decision
+    return TypeChoiceMade(
+        step=planned.step,
+        chosen=decision.chosen.value,
+        items=planned.items,
+        reason=decision.reason,
+        uncertainties={t.value: u for t, u in decision.uncertainties.items()},
+        weights={t.value: w for t, w in decision.weights.items()},
+        scores={t.value: v for t, v in decision.scores.items()},
+    )
 
 
 class _Terminated:
@@ -348,6 +375,8 @@ class FeedbackSide:
             daemon=True,
         )
         self.stats = FeedbackStats()
+        self.choices: list[TypeChoiceMade] = []
+        """Every type choice the child reported, oldest first (``FeedbackStats.choices`` of each message)."""
         self.models_received = 0
         self.last_model: ModelMessage | None = None
         self.died = False
@@ -442,6 +471,7 @@ class FeedbackSide:
                 return 1
             case FeedbackStats():
                 self.stats = message
+                self.choices.extend(message.choices)
             case Finished():
                 self._done = True
         return 0

@@ -15,6 +15,7 @@ candidate subset ``oversample`` times larger than needed.
 from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -106,8 +107,32 @@ def _score_with_one_model(
     return None  # a new model at every try: the next planning round will see a settled one
 
 
+@dataclass(frozen=True)
+class TypeDecision:
+    """One choice of the ``TypeChooser``: what it chose and what it weighed, for the run's log.
+
+    Attributes:
+        chosen: the type chosen.
+        strategy: how it was chosen.
+        reason: ``untrained first`` (a type without a model, in turn), ``highest score`` (the
+            uncertainty choice), ``in turn`` (round robin), ``drawn`` (random, mix).
+        uncertainties: each available type's uncertainty as given (inf: no model yet).
+        weights: what each available type's uncertainty was multiplied by in its score (its gate,
+            at least ``GATE_FLOOR``, over its cost); under ``mix``, its draw probability; empty
+            for round robin and random.
+        scores: uncertainty x weight of each available type (``uncertainty`` strategy only).
+    """
+
+    chosen: FeedbackType
+    strategy: TypeChoice
+    reason: str
+    uncertainties: dict[FeedbackType, float] = field(default_factory=dict)
+    weights: dict[FeedbackType, float] = field(default_factory=dict)
+    scores: dict[FeedbackType, float] = field(default_factory=dict)
+
+
 class TypeChooser:
-    """Picks the next feedback type among ``types``.
+    """Picks the next feedback type among ``types``; ``last`` is its latest ``TypeDecision``.
 
     Args:
         types: the types this run asks for.
@@ -146,6 +171,8 @@ class TypeChooser:
         self.weights = weights / weights.sum() if weights.sum() > 0 else np.full(len(self.types), 1 / len(self.types))
         self._rng = np.random.default_rng(seed)
         self._turn = 0
+        self.last: TypeDecision | None = None
+        """The latest choice and what it weighed (None before the first, or when none was possible)."""
 
     def choose(
         self,
@@ -162,33 +189,44 @@ class TypeChooser:
         the feedback no better than chance takes the budget (HalfCheetah: descriptive preferences got
         258 of 346 items at 100k steps, demonstrations, the best validated type, 8).
         """
+        self.last = self._decide(uncertainties, available, gates)
+        return None if self.last is None else self.last.chosen
+
+    def _decide(
+        self,
+        uncertainties: Mapping[FeedbackType, float] | None,
+        available: Collection[FeedbackType] | None,
+        gates: Mapping[FeedbackType, float] | None,
+    ) -> TypeDecision | None:
         types = self.types if available is None else tuple(t for t in self.types if t in available)
         if not types:
             return None
+        given = {t: float(uncertainties.get(t, float("inf"))) for t in types} if uncertainties is not None else {}
         if self.strategy is TypeChoice.ROUND_ROBIN:
             chosen = types[self._turn % len(types)]
             self._turn += 1
-            return chosen
+            return TypeDecision(chosen, self.strategy, "in turn", given)
         if self.strategy is TypeChoice.RANDOM:
-            return types[int(self._rng.integers(len(types)))]
+            return TypeDecision(types[int(self._rng.integers(len(types)))], self.strategy, "drawn", given)
         if self.strategy is TypeChoice.MIX:
             weights = np.array([self.weights[self.types.index(t)] for t in types])
             if weights.sum() <= 0:
                 return None
-            return types[int(self._rng.choice(len(types), p=weights / weights.sum()))]
+            probabilities = weights / weights.sum()
+            chosen = types[int(self._rng.choice(len(types), p=probabilities))]
+            drawn = dict(zip(types, probabilities.tolist(), strict=True))
+            return TypeDecision(chosen, self.strategy, "drawn", given, drawn)
         if uncertainties is None:
             raise ValueError("the uncertainty strategy needs the types' uncertainties")
-        untrained = [t for t in types if not np.isfinite(uncertainties.get(t, float("inf")))]
+        gate = {t: 1.0 if gates is None else max(float(gates.get(t, 1.0)), GATE_FLOOR) for t in types}
+        factors = {t: gate[t] / self.costs[t] for t in types}
+        untrained = [t for t in types if not np.isfinite(given[t])]
         if untrained:  # a type with no model yet: ask it first, in turn
             chosen = untrained[self._turn % len(untrained)]
             self._turn += 1
-            return chosen
-
-        def score(t: FeedbackType) -> float:
-            gate = 1.0 if gates is None else max(float(gates.get(t, 1.0)), GATE_FLOOR)
-            return uncertainties[t] * gate / self.costs[t]
-
-        return max(types, key=score)
+            return TypeDecision(chosen, self.strategy, "untrained first", given, factors)
+        scores = {t: given[t] * gate[t] / self.costs[t] for t in types}
+        return TypeDecision(max(types, key=scores.__getitem__), self.strategy, "highest score", given, factors, scores)
 
 
 def select_items(

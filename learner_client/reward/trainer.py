@@ -328,6 +328,11 @@ class RewardTrainer:
             return preference_loss(values("x1", "w1"), values("x2", "w2"), y)
         return regression_loss(values("x1", "w1"), y)
 
+    @property
+    def latest_round(self) -> RoundStats | None:
+        """The latest round that published a model (its per-type losses and epochs), or None before it."""
+        return self.rounds[-1] if self.rounds else None
+
     def counts(self) -> dict[FeedbackType, int]:
         """Labelled items per learned type."""
         return {t: len(d) for t, d in self.datasets.items()}

@@ -1,7 +1,8 @@
 """The learner end to end: ``oracle-server`` in one process, ``learner-client`` in another.
 
 Short runs on Hopper-v5 (tiny experts) with a small budget asked round robin, so every type is
-asked; then a resume of the same run directory, an export, and a run with no oracle at all.
+asked; then a resume of the same run directory, an export, and a run with no oracle at all. The
+module's oracle also answers ``oracle-ask``.
 """
 
 from __future__ import annotations
@@ -15,10 +16,13 @@ import pytest
 
 import protocol as p
 from network.zenoh_config import free_port
+from oracle_server import ask
+from tests.support import TEST_ENV
 from tests.support.learners import run_learner
 from tests.support.servers import ServerProcess
 
 pytestmark = pytest.mark.slow
+
 
 def queries(run_dir: Path) -> list[dict[str, object]]:
     with sqlite3.connect(run_dir / "feedback.sqlite") as db:
@@ -32,12 +36,15 @@ def queries(run_dir: Path) -> list[dict[str, object]]:
 @pytest.fixture(scope="module")
 def first_run(oracle: ServerProcess, tmp_path_factory: pytest.TempPathFactory) -> Path:
     run_dir = tmp_path_factory.mktemp("learner") / "run"
-    run_learner(run_dir, "--timesteps", "6000", "--budget", "96", "--connect", oracle.endpoint)
+    run_learner(
+        run_dir, "--timesteps", "6000", "--budget", "96", "--connect", oracle.endpoint, "--log-interval", "1000"
+    )
     return run_dir
 
 
 def test_a_short_run_asks_every_type_and_learns(first_run: Path) -> None:
     summary = json.loads((first_run / "summary.json").read_text())
+    assert summary["timesteps"] == 6000  # exactly (SB3's PPO: 8192, two whole rollouts of 2 x 2048)
     rows = queries(first_run)
     answered = {r["feedback_type"] for r in rows if r["status"] == "answered"}
     assert answered == {t.value for t in p.FeedbackType}, rows
@@ -49,9 +56,19 @@ def test_a_short_run_asks_every_type_and_learns(first_run: Path) -> None:
     assert labelled >= {"rating", "comparison", "demonstration", "description", "descriptive_preference"}, summary
     assert summary["wait_s"] < 1.0, summary  # the agent never waits on the network
     assert summary["reward_correlation"], summary
+    assert summary["asked_per_type"] and sum(summary["asked_per_type"].values()) == summary["asked_items"], summary
     with (first_run / "logs" / "progress.csv").open() as f:
-        header = next(csv.reader(f))
-    assert {"reward/version", "feedback/asked_items", "rollout/ep_rew_mean", "learner/wait_s"} <= set(header)
+        progress = list(csv.DictReader(f))
+    header = set(progress[0])
+    assert {"reward/version", "feedback/asked_items", "rollout/ep_rew_mean", "learner/wait_s"} <= header
+    assert [int(r["time/total_timesteps"]) for r in progress] == list(range(1000, 6001, 1000))  # --log-interval
+    assert {"rollout/learned_ep_rew_mean", "feedback/asked_rating", "chooser/chosen_rating"} <= header, header
+    assert {f"reward/{loss}_{t}" for t in labelled for loss in ("train_loss", "validation_loss")} & header, header
+    assert any(h.startswith("chooser/uncertainty_") for h in header), header
+    with (first_run / "logs" / "choices.csv").open() as f:
+        choices = list(csv.DictReader(f))
+    assert len(choices) == len(rows), (choices, rows)  # one per query sent
+    assert {c["chosen"] for c in choices} == answered and all(c["reason"] == "in turn" for c in choices)
     assert list((first_run / "logs").glob("events.out.tfevents.*")), "no TensorBoard log"
     assert (first_run / "agent.zip").is_file()
     assert (first_run / "reward_models.npz").is_file()  # a resumed run scores with them at once
@@ -67,7 +84,7 @@ def test_a_resumed_run_does_not_ask_again(first_run: Path, oracle: ServerProcess
             assert after[query_id]["answered_at"] == row["answered_at"]
             assert after[query_id]["attempts"] == row["attempts"]
     summary = json.loads((first_run / "summary.json").read_text())
-    assert summary["timesteps"] >= 10_000
+    assert summary["timesteps"] == 10_000
     assert summary["asked_items"] <= 120
     assert sum(summary["feedback"].values()) >= 1
 
@@ -80,7 +97,29 @@ def test_no_oracle_does_not_stall_or_crash(tmp_path: Path) -> None:
         "--query-timeout", "2",
     )  # fmt: skip
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["timesteps"] >= 3000
+    assert summary["timesteps"] == 3000
     assert sum(summary["feedback"].values()) == 0
     assert summary["reward_versions"] == 0
     assert all(r["status"] in ("pending", "failed") for r in queries(run_dir)), result.stdout
+
+
+def test_oracle_ask_says_the_scale_the_returns_and_what_each_answer_means(
+    oracle: ServerProcess, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = ask.main(["--env", TEST_ENV, "--connect", oracle.endpoint, "--length", "20", "--timeout", "60"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    header = [line for line in out.splitlines() if line.startswith(("  segment A:", "  rating scale:"))]
+    assert len(header) == 2, out
+    assert "true return" in header[0] and "(discounted, gamma" in header[0], out
+    assert header[1].startswith("  rating scale: 1-10, equal bins of the discounted return"), out
+    answers = {line.split()[0]: line for line in out.splitlines() if " ms  " in line}
+    assert set(answers) == {t.value for t in p.FeedbackType}, out
+    assert "of 10: return" in answers["rating"] or "skipped" in answers["rating"], out
+    assert any(w in answers["comparison"] for w in ("the first is better", "the second is better", "equal")), out
+    assert "a demonstration of" in answers["demonstration"] and "own:" in answers["demonstration"], out
+    assert any(w in answers["correction"] for w in ("beats the segment's", "none better found", "not above")), out
+    assert "clusters; their judged reward" in answers["description"], out
+    assert (
+        "judged region rewards" in answers["descriptive_preference"] or "skipped" in answers["descriptive_preference"]
+    )

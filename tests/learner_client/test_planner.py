@@ -58,9 +58,16 @@ def test_only_served_types_and_never_the_same_segment_twice(
         assert planner.plan(step=0) == 0
         assert planner.asked_per_type[p.FeedbackType.RATING] == 12
         assert sum(planner.asked_per_type.values()) == 12  # no other type: nobody serves them
+        planned = planner.take_planned()  # each query's type choice, for the run's log
+        assert [(q.step, q.items, q.decision.chosen) for q in planned] == [(0, 4, p.FeedbackType.RATING)] * 3
+        assert planned[0].decision.reason == "untrained first" and set(planned[0].decision.uncertainties) == {
+            p.FeedbackType.RATING
+        }  # the only type served is the only one weighed
+        assert planner.take_planned() == [] and planner.chosen_per_type[p.FeedbackType.RATING] == 3
         for seed in range(12, 16):  # fresh behaviour: one more query
             pool.add(recorded(seed))
-        assert planner.plan(step=0) == 1
+        assert planner.plan(step=5) == 1
+        assert [q.step for q in planner.take_planned()] == [5]
         wait_until(lambda: len(answers.got) == 4 and dispatcher.pending() == 0)
         asked = [s.observations.tobytes() for q, _ in answers.got for s in q.segments]  # type: ignore[attr-defined]
         assert len(asked) == len(set(asked)) == 16

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from learner_client.feedback.selection import (
+    GATE_FLOOR,
     PredictionCache,
     SegmentChoice,
     TypeChoice,
@@ -143,6 +144,30 @@ def test_uncertainty_is_weighed_by_each_types_validation_gate_with_a_floor() -> 
     # a type that does not validate (gate 0) still counts at GATE_FLOOR: asked once the others are known
     assert chooser.choose({R: 1.0, C: 100.0, D: 0.5}, gates={R: 0.0, C: 0.0, D: 0.02}) is C
     assert chooser.choose({R: 1.0, C: 0.1, D: 0.5}, gates={R: 0.0, C: 0.0, D: 0.9}) is D
+
+
+def test_each_choice_is_kept_with_what_it_weighed() -> None:
+    """``last``: the run's log shows the type chosen beside every type's uncertainty, weight and score."""
+    chooser = TypeChooser((R, C, D), TypeChoice.UNCERTAINTY, costs={D: 2.0})
+    assert chooser.last is None
+    assert chooser.choose({R: 1.0, C: 3.0, D: 4.0}, gates={R: 0.5, C: 0.1, D: 0.0}) is R
+    decision = chooser.last
+    assert decision is not None and decision.chosen is R and decision.reason == "highest score"
+    assert decision.uncertainties == {R: 1.0, C: 3.0, D: 4.0}
+    assert decision.weights == pytest.approx({R: 0.5, C: 0.1, D: GATE_FLOOR / 2.0})  # gate (floored) / cost
+    assert decision.scores == pytest.approx({R: 0.5, C: 0.3, D: 4.0 * GATE_FLOOR / 2.0})
+    chooser.choose({R: float("inf"), C: 3.0}, available={R, C})
+    assert chooser.last is not None and chooser.last.chosen is R and chooser.last.reason == "untrained first"
+    assert set(chooser.last.uncertainties) == {R, C} and not chooser.last.scores  # D is not served: not weighed
+    assert chooser.choose({R: 1.0}, available=set()) is None and chooser.last is None
+
+    mix = TypeChooser((R, C), TypeChoice.MIX, mix={R: 3.0, C: 1.0})
+    mix.choose()
+    assert mix.last is not None and mix.last.reason == "drawn" and mix.last.weights == pytest.approx({R: 0.75, C: 0.25})
+    turns = TypeChooser((R, C), TypeChoice.ROUND_ROBIN)
+    turns.choose({R: 2.0, C: 1.0})
+    assert turns.last is not None and turns.last.reason == "in turn" and turns.last.uncertainties == {R: 2.0, C: 1.0}
+    assert not turns.last.weights
 
 
 # --- uncertainty of a type -----------------------------------------------------------------------
