@@ -177,6 +177,8 @@ class LearnerConfig:
     """How the joint reward combines the per-type models."""
     gate_by_validation: bool = field(default=True, metadata=option(negate="--no-gating"))
     """Weigh each type also by how well it explains the feedback it did not train on."""
+    gate_on_own_items: bool = field(default=True, metadata=option(negate="--gate-on-others-only"))
+    """Count a type's own held-out items in its gate (off: it is judged by the other types' feedback only)."""
     reward_shift: float = REWARD_SHIFT
     """Added to the standardised joint reward, then clipped at 0 (0: off); keeps being alive worth something."""
     segment_length: int = 50

@@ -17,6 +17,9 @@ CONFIGS: dict[str, list[str]] = {
     "mix_no_descriptive_preference": ["--types", ",".join(t for t in FeedbackType if t != "descriptive_preference")],
     # The 500k mix collapsed once the chooser turned to corrections of a good agent (diagnosis.md).
     "mix_no_correction": ["--types", ",".join(t for t in FeedbackType if t != "correction")],
+    # H3/H4: demonstrations and corrections passed their own items while ranking the agent backwards.
+    "mix_gate_others": ["--types", "all", "--gate-on-others-only"],
+    "mix_round_robin_gate_others": ["--types", "all", "--type-choice", "round_robin", "--gate-on-others-only"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, the uncertainty type choice,
 disagreement segment choice, inverse-variance combination."""

@@ -139,7 +139,9 @@ class _Child:
             max_pairs=config.segment_length,
             reference=self.pool.recent_pairs,
             random_rollout=random_rollout_from(config.env_id, seed=config.seed),
-            config=TrainerConfig(round_seconds=config.reward_round_s, seed=config.seed),
+            config=TrainerConfig(
+                round_seconds=config.reward_round_s, seed=config.seed, gate_on_own_items=config.gate_on_own_items
+            ),
         )
         for answered in self.store.answers():  # a resumed run learns from what it was told before
             self.trainer.inbox.put((answered.query, answered.reply))

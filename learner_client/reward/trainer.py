@@ -52,6 +52,8 @@ class TrainerConfig:
     """Wall-clock bound of one training round (all types)."""
     validation_every: int = 5
     """Every n-th item of a type is held out for early stopping (once it has 2n items)."""
+    gate_on_own_items: bool = True
+    """Whether a type's validation gate also counts its own held-out items (``validation_quality``)."""
     seed: int = 0
 
 
@@ -216,7 +218,8 @@ class RewardTrainer:
         """Every trained model's agreement with the feedback it did not train on."""
         datasets = {t: d.arrays() for t, d in self.datasets.items() if len(d)}
         held_out = {t: self._holdout(len(a["y"])) for t, a in datasets.items()}
-        return validation_quality(stacked, trained, datasets, held_out, self.encoder.mean, self.encoder.std)
+        return validation_quality(stacked, trained, datasets, held_out, self.encoder.mean, self.encoder.std,
+                                  own_items=self.config.gate_on_own_items)  # fmt: skip
 
     def _holdout(self, n: int) -> np.ndarray:
         """Which of a type's ``n`` items its model does not train on: every ``validation_every``-th,

@@ -79,6 +79,7 @@ def validation_quality(
     held_out: Mapping[FeedbackType, np.ndarray],
     mean: np.ndarray,
     std: np.ndarray,
+    own_items: bool = True,
 ) -> dict[FeedbackType, float | None]:
     """Each trained type's mean agreement over the datasets it can be tested on (None: none).
 
@@ -87,6 +88,10 @@ def validation_quality(
         datasets: every type's arrays (``TypeDataset.arrays``).
         held_out: per type, the boolean mask of its items its own model did not train on.
         mean, std: the feature standardisation the models were trained with.
+        own_items: also test each model on its own type's held-out items. Off, a model is judged by
+            the other types' feedback only: on HalfCheetah the demonstration model passed its own
+            items (expert over random) at 0.84 while it ranked the agent's segments backwards
+            (``diagnosis.md``, H3 and H4).
     """
     scores: dict[FeedbackType, list[float]] = {t: [] for t in trained}
     for data_type, arrays in datasets.items():
@@ -98,6 +103,8 @@ def validation_quality(
         second = _set_values(net, arrays["x2"][rows], arrays["w2"][rows], mean, std) if "x2" in arrays else None
         own = np.asarray(held_out.get(data_type, np.zeros(len(arrays["y"]), bool)))[rows]
         for t, model_type in enumerate(trained):
+            if model_type is data_type and not own_items:
+                continue
             keep = own if model_type is data_type else np.ones(len(rows), dtype=bool)
             if second is not None:
                 score = pairwise_agreement(first[t][keep], second[t][keep], targets[keep])

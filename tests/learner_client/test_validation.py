@@ -4,8 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from learner_client.reward.validation import MAX_PAIRS, gates, latest_rows, pairwise_agreement, regression_agreement
+from learner_client.reward.model import TypedRewardNet
+from learner_client.reward.validation import (
+    MAX_PAIRS,
+    gates,
+    latest_rows,
+    pairwise_agreement,
+    regression_agreement,
+    validation_quality,
+)
 from protocol import FeedbackType
+from tests.support.rewards import linear_model
 
 R, C, D = FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.DEMONSTRATION
 
@@ -49,3 +58,26 @@ def test_the_latest_items_are_taken_up_to_the_pair_budget() -> None:
     assert latest_rows(np.zeros((0, 50))).tolist() == []
     huge = np.ones((3, MAX_PAIRS + 1))
     assert latest_rows(huge).tolist() == [2]  # one item even past the budget
+
+
+def test_a_model_can_be_judged_by_the_other_types_feedback_only() -> None:
+    """H3/H4 of the HalfCheetah diagnosis: the demonstration model passed its own items (expert over
+    random) while it ranked the agent's segments backwards. Here it is right on its own items and
+    wrong on the comparisons: counted with its own items it looks like chance (0), judged by the
+    others only it is always wrong (-1) and its gate closes."""
+    net = TypedRewardNet([linear_model(np.array([[1.0, 0.0]] * 4))]).eval()  # values feature 0
+    rng = np.random.default_rng(0)
+
+    def pairs(n: int, first_better_on: int) -> dict[str, np.ndarray]:
+        x1, x2 = rng.normal(size=(n, 1, 2)), rng.normal(size=(n, 1, 2))
+        return {"x1": x1, "w1": np.ones((n, 1)), "x2": x2, "w2": np.ones((n, 1)),
+                "y": (x1[:, 0, first_better_on] > x2[:, 0, first_better_on]).astype(np.float64)}  # fmt: skip
+
+    datasets = {D: pairs(20, first_better_on=0), C: pairs(20, first_better_on=1)}
+    datasets[C]["x2"][..., 0] = datasets[C]["x1"][..., 0] + np.where(datasets[C]["y"] > 0.5, 1.0, -1.0)[:, None]
+    held_out = {D: np.ones(20, dtype=bool), C: np.zeros(20, dtype=bool)}
+    zero, one = np.zeros(2), np.ones(2)
+    with_own = validation_quality(net, (D,), datasets, held_out, zero, one)
+    others_only = validation_quality(net, (D,), datasets, held_out, zero, one, own_items=False)
+    assert with_own[D] == 0.0 and others_only[D] == -1.0
+    assert gates(others_only, (D,)).tolist() == [1.0]  # nothing validates: all alike (gates' fallback)
