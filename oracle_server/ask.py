@@ -27,27 +27,22 @@ from network.trust import TrustedAnswerers
 from network.zenoh_config import endpoints_or_default, zenoh_config
 from protocol import (
     ComparisonQuery,
-    ComparisonReply,
     Correction,
     CorrectionQuery,
-    CorrectionReply,
     DemonstrationQuery,
-    DemonstrationReply,
     Description,
     DescriptionQuery,
-    DescriptionReply,
     DescriptivePreference,
     DescriptivePreferenceQuery,
-    DescriptivePreferenceReply,
     ErrorReply,
     FeedbackType,
     Preference,
     Query,
     RatingQuery,
-    RatingReply,
     Reply,
     Segment,
 )
+from protocol.kinds import KINDS
 from simulation.segments import discounted_return, random_segments
 from simulation.simulators import Simulator, make_simulator
 
@@ -174,26 +169,16 @@ class AnswerExplainer:
 
     # -- what was answered ---------------------------------------------------------------------
     def explain(self, query: Query, reply: Reply | ErrorReply) -> str:
-        """The answer to ``query`` in words, with what it means."""
+        """The answer to ``query`` in words, with what it means: one phrase per item, by its type's
+        row of the kinds table (the query's items field and the reply's)."""
         if isinstance(reply, ErrorReply):
             return f"error {reply.code.value}: {reply.message}"
-        if isinstance(query, RatingQuery) and isinstance(reply, RatingReply):
-            return "; ".join(self._rating(s, r) for s, r in zip(query.segments, reply.ratings, strict=True))
-        if isinstance(query, ComparisonQuery) and isinstance(reply, ComparisonReply):
-            return "; ".join(self._comparison(pair, p) for pair, p in zip(query.pairs, reply.preferences, strict=True))
-        if isinstance(query, DemonstrationQuery) and isinstance(reply, DemonstrationReply):
-            return "; ".join(
-                self._demonstration(start, d) for start, d in zip(query.starts, reply.demonstrations, strict=True)
-            )
-        if isinstance(query, CorrectionQuery) and isinstance(reply, CorrectionReply):
-            return "; ".join(self._correction(s, c) for s, c in zip(query.segments, reply.corrections, strict=True))
-        if isinstance(query, DescriptionQuery) and isinstance(reply, DescriptionReply):
-            return "; ".join(self._description(s, d) for s, d in zip(query.segments, reply.descriptions, strict=True))
-        if isinstance(query, DescriptivePreferenceQuery) and isinstance(reply, DescriptivePreferenceReply):
-            return "; ".join(
-                self._descriptive_preference(pair, p) for pair, p in zip(query.pairs, reply.preferences, strict=True)
-            )
-        return f"an answer of {type(reply).__name__} to a {query.feedback_type.value} query"
+        kind = KINDS[query.feedback_type]
+        if not isinstance(reply, kind.reply):
+            return f"an answer of {type(reply).__name__} to a {query.feedback_type.value} query"
+        phrase = getattr(self, f"_{query.feedback_type.value}")
+        asked, answered = getattr(query, kind.asked.value), getattr(reply, kind.answered)
+        return "; ".join(phrase(item, answer) for item, answer in zip(asked, answered, strict=True))
 
     def _rating(self, segment: Segment, rating: int | None) -> str:
         name, value = self._name(segment), self._return_of(segment)
