@@ -27,7 +27,7 @@ from learner_client.agent.stopping import StopRequest
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.plots import plot_runs
 from network.processes import oracle_command, spawn, stop_and_report, wait_until_answering
-from network.zenoh_config import free_port
+from network.zenoh_config import default_config_file, free_port
 
 REFERENCE_EPISODES = 5
 """Episodes of random actions (and of each expert) played when the experts' ``evaluation.json`` has no scores."""
@@ -116,6 +116,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--budget", type=int, default=300, help="feedback items the learned run asks for")
     parser.add_argument("--run-dir", type=Path, default=Path("runs/demo"), help="both runs, oracle state, plot")
     parser.add_argument("--seed", type=int, default=0, help="seed of both runs")
+    parser.add_argument("--zenoh-config", type=Path, default=default_config_file(), metavar="FILE",
+                        help="Zenoh's own JSON5 configuration for the oracle and the learner (default: $ZENOH_CONFIG); "
+                        "the demo's own loopback endpoints apply on top")  # fmt: skip
     args = parser.parse_args(argv)
     args.expert_dir = demo_experts(args.env, args.expert_dir, train_steps=args.train_steps)
 
@@ -127,6 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         answerer_id="demo-oracle",
         expert_dir=args.expert_dir,
         state_dir=args.run_dir / "oracle_state",
+        extra=["--zenoh-config", str(args.zenoh_config)] if args.zenoh_config else [],
     )
     print("starting the oracle:", " ".join(command[2:]))
     server = spawn(command)
@@ -139,6 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             budget=args.budget,
             run_dir=args.run_dir / "learned",
             connect=(endpoint,),
+            zenoh_config=args.zenoh_config,
         )
         with StopRequest().installed() as stop:  # Ctrl-C ends a run in order, and the demo with it
             print(f"\nlearner: PPO on {args.env} from feedback of all six types, {args.budget} items")

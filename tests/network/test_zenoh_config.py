@@ -95,12 +95,14 @@ def test_a_bad_file_is_one_clear_error(tmp_path: Path, text: str, fragment: str)
 
 
 def test_every_command_reads_the_file_and_zenoh_config_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """``--zenoh-config`` on the oracle, the labelling server, the router, oracle-ask and the learner;
+    """``--zenoh-config`` on the oracle, the labelling server, the router, oracle-ask, the demos and the learner;
     ``$ZENOH_CONFIG`` is its default, as for Zenoh's own tools."""
     file = _file(tmp_path, '{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:7999"]}}')
     (tmp_path / "bad").mkdir()
     bad = _file(tmp_path / "bad", "{mode: ")
-    for command in ("oracle_server.cli", "labelling_server.cli", "network.router", "oracle_server.ask"):
+    commands = ("oracle_server.cli", "labelling_server.cli", "network.router", "oracle_server.ask",
+                "oracle_server.demo", "learner_client.demo")  # fmt: skip
+    for command in commands:
         done = subprocess.run([sys.executable, "-m", command, "--help"], capture_output=True, text=True, timeout=60)
         assert "--zenoh-config FILE" in done.stdout and "$ZENOH_CONFIG" in done.stdout, command
     from oracle_server.cli import configs_from_args
