@@ -239,10 +239,18 @@ PARENT_POLL_S = 0.5
 
 
 def _init_worker(
-    env_id: str, expert_paths: list[Path], checkpoint_paths: list[Path], rtol: float, atol: float, collected: Any
+    env_id: str,
+    expert_paths: list[Path],
+    checkpoint_paths: list[Path],
+    rtol: float,
+    atol: float,
+    collected: Any,
+    parent: int,
 ) -> None:
     global _WORKER
-    _exit_with_parent(os.getppid())
+    # The pid as the oracle passed it, not getppid() here: a spawned worker imports for seconds first,
+    # and an oracle killed meanwhile would leave it re-parented, watching its new parent.
+    _exit_with_parent(parent)
     import torch
 
     torch.set_num_threads(1)  # as fast or faster at these sizes, and leaves cores to other workers
@@ -370,7 +378,7 @@ class GroundTruthPool:
         """Queued tasks dropped unrun because their query had ended (refused, failed)."""
         self._collected = multiprocessing.get_context("spawn").Value("q", 0)
         """Calibration steps collected so far, by every worker (shared memory: ``collected_steps``)."""
-        self._initargs = (env_id, list(expert_paths), list(checkpoint_paths), rtol, atol, self._collected)
+        self._initargs = (env_id, list(expert_paths), list(checkpoint_paths), rtol, atol, self._collected, os.getpid())
         self._lock = threading.Lock()  # the queue, the running count and the executor
         self._local: GroundTruth | None = None
         self._executor: ProcessPoolExecutor | None = None

@@ -134,6 +134,7 @@ def serve(config: LabellingConfig, service_config: ServiceConfig, stop: threadin
     label_log = LabelLog(config.world.env_state_dir / "labels.sqlite")
     board = TaskBoard(config.lease_timeout_s, label_log, config.heartbeat_timeout_s, config.undo_window_s)
     secret = session_secret(config.session_secret_path)
+    answerer: HumanAnswerer | None = None
     try:
         answerer = HumanAnswerer(world, answerer_id, renders, board, config.feedback_types, config.render_size,
                                  f"http://{config.host}:{config.port}/")  # fmt: skip
@@ -169,6 +170,8 @@ def serve(config: LabellingConfig, service_config: ServiceConfig, stop: threadin
                 web.should_exit = True
                 web_thread.join(timeout=10)
     finally:
+        if answerer is not None:
+            answerer.close()
         renders.close()
         world.close()
         label_log.close()

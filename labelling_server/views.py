@@ -10,15 +10,25 @@ What a person does per type:
 - demonstration and correction, discrete actions (highway-env): the person drives the environment
   from the given state with the keyboard (a correction may also say "no better behaviour").
 - demonstration and correction, continuous control: nobody can steer 17 joints by hand, so the
-  person chooses the best of several behaviours from the same start state (each expert's rollout
-  and one of random behaviour, in a shuffled order); a correction shows the original beside them
-  and may say "none is better". The chosen rollout is returned, exactly as it was simulated.
+  person chooses the best of several behaviours from the same start state, each labelled with its
+  source (checkpoints of one training run at about a third and two thirds of its training, the
+  run's final expert, random actions: ``labelling_server.behaviours``), in a shuffled order; a
+  correction shows the original beside them and may say "none is better". The chosen rollout is
+  returned, exactly as it was simulated.
 - description: the segment's (state, action) pairs grouped by the cluster they fall in (the same
   k-means buffer as the oracle, fed by the segments asked about), each cluster shown through its
-  member frames, scored 1-10; a score maps linearly onto the range of the clusters' mean rewards
-  (1 = lowest, 10 = highest), so the reply has the oracle's units.
+  steps in this segment and short clips of its members nearest its centre elsewhere
+  (``labelling_server.members``), with its size, and scored 1-10; a score maps linearly onto the
+  range of the clusters' mean rewards (1 = lowest, 10 = highest), so the reply has the oracle's units.
 - descriptive preference: the two regions shown the same way, first / second / equal. A person
   judges the regions as a whole, so the descriptions in the reply carry rewards of 0.
+
+Clips carry the environment's real time (``fps``: steps per simulated second); the page plays them
+at it by default, and the clips of one item that belong together (a comparison's two, the
+behaviours to choose among and the original) on one clock.
+
+Every segment that replays and is plausible goes into the world's k-means buffer, as the oracle
+does, and into the server's own pieces of behaviour that members are drawn from.
 """
 
 from __future__ import annotations
@@ -65,9 +75,15 @@ class Desk(Protocol):
 
     def clip(self, start: SimState, actions: np.ndarray) -> dict[str, Any]: ...
 
-    def region(self, segment: Segment, assignments: np.ndarray) -> dict[str, Any]: ...
+    def region(self, segment: Segment, assignments: np.ndarray, model: ClusterModel) -> dict[str, Any]: ...
 
-    def candidates(self, rollouts: list[Rollout], seed: str) -> tuple[list[dict[str, Any]], list[Rollout]]: ...
+    def behaviours(self, starts: list[SimState], horizon: int, seed: int) -> list[list[tuple[str, Rollout]]]: ...
+
+    def candidates(
+        self, labelled: list[tuple[str, Rollout]], seed: str
+    ) -> tuple[list[dict[str, Any]], list[Rollout]]: ...
+
+    def remember(self, segments: list[Segment]) -> None: ...
 
     def open_drive(self, task_id: str, index: int) -> PlaySession | None: ...
 
@@ -93,6 +109,14 @@ def _integer(value: object, low: int, high: int) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and low <= value <= high
 
 
+def _observe(desk: Desk, segments: list[Segment], rewards: list[np.ndarray]) -> None:
+    """Let the world's buffer, and the pieces members are drawn from, follow the plausible segments."""
+    keep = desk.world.plausible(segments, rewards)
+    plausible = [s for s, k in zip(segments, keep, strict=True) if k]
+    desk.world.observe(plausible, [r for r, k in zip(rewards, keep, strict=True) if k])
+    desk.remember(plausible)
+
+
 def _preference(value: object) -> str:
     if value not in ("first", "second", "equal"):
         raise BoardError(400, f"answer first, second or equal, got {value!r}")
@@ -101,8 +125,9 @@ def _preference(value: object) -> str:
 
 class RatingView(View):
     def prepare(self, desk: Desk, query: Any) -> Prepared:
-        desk.world.observe(query.segments, desk.world.replay(query.segments))
-        return [desk.clip(s.start, s.actions) for s in query.segments], [{} for _ in query.segments]
+        segments = list(query.segments)
+        _observe(desk, segments, desk.world.replay(segments))
+        return [desk.clip(s.start, s.actions) for s in segments], [{} for _ in segments]
 
     def check(self, desk: Desk, task: Task, index: int, value: Any) -> Any:
         if not _integer(value, 1, 10):
@@ -116,10 +141,11 @@ class RatingView(View):
 class ComparisonView(View):
     def prepare(self, desk: Desk, query: Any) -> Prepared:
         segments = [s for pair in query.pairs for s in pair]
-        desk.world.observe(segments, desk.world.replay_pairs(segments))
+        rewards = desk.world.replay_pairs(segments)
         views = [
             {"first": desk.clip(a.start, a.actions), "second": desk.clip(b.start, b.actions)} for a, b in query.pairs
         ]
+        _observe(desk, segments, rewards)
         return views, [{} for _ in query.pairs]
 
     def check(self, desk: Desk, task: Task, index: int, value: Any) -> Any:
@@ -133,13 +159,17 @@ class ComparisonView(View):
 class DescriptionView(View):
     def prepare(self, desk: Desk, query: Any) -> Prepared:
         world = desk.world
-        world.observe(query.segments, world.replay(query.segments))
+        segments = list(query.segments)
+        rewards = world.replay(segments)
         model = world.cluster_model
+        for segment in segments:  # every segment first, then the clusters' members
+            desk.clip(segment.start, segment.actions)
         views, private = [], []
-        for segment in query.segments:
+        for segment in segments:
             assignments = world.assign(segment, model)
-            views.append(desk.region(segment, assignments))
+            views.append(desk.region(segment, assignments, model))
             private.append({"model": model, "assignments": assignments})
+        _observe(desk, segments, rewards)  # after: a segment's own steps are not its "members elsewhere"
         return views, private
 
     def check(self, desk: Desk, task: Task, index: int, value: Any) -> Any:
@@ -171,13 +201,16 @@ class DescriptivePreferenceView(View):
     def prepare(self, desk: Desk, query: Any) -> Prepared:
         world = desk.world
         segments = [s for pair in query.pairs for s in pair]
-        world.observe(segments, world.replay_pairs(segments))
+        rewards = world.replay_pairs(segments)
         model = world.cluster_model
+        for segment in segments:  # both segments of every pair first, then the clusters' members
+            desk.clip(segment.start, segment.actions)
         views, private = [], []
         for a, b in query.pairs:
             first, second = world.assign(a, model), world.assign(b, model)
-            views.append({"first": desk.region(a, first), "second": desk.region(b, second)})
+            views.append({"first": desk.region(a, first, model), "second": desk.region(b, second, model)})
             private.append({"model": model, "first": first, "second": second})
+        _observe(desk, segments, rewards)
         return views, private
 
     def check(self, desk: Desk, task: Task, index: int, value: Any) -> Any:
@@ -249,8 +282,8 @@ class DemonstrationView(_ActingView):
             )
         views, private = [], []
         no_actions = np.zeros((0, *world.info.action_shape), np.float32)
-        for i, rollouts in enumerate(world.rollouts(starts, horizon, seed=zlib.crc32(query.query_id.encode()))):
-            shown, kept = desk.candidates(rollouts, f"{query.query_id}/{i}")
+        for i, labelled in enumerate(desk.behaviours(starts, horizon, zlib.crc32(query.query_id.encode()))):
+            shown, kept = desk.candidates(labelled, f"{query.query_id}/{i}")
             views.append({"start": desk.clip(starts[i], no_actions), "candidates": shown, "horizon": horizon})
             private.append({"rollouts": kept})
         return views, private
@@ -266,15 +299,16 @@ class CorrectionView(_ActingView):
     def prepare(self, desk: Desk, query: Any) -> Prepared:
         segments = list(query.segments)
         world = desk.world
-        world.observe(segments, world.replay(segments))
+        _observe(desk, segments, world.replay(segments))
         if desk.discrete:
             shown = [{"original": desk.clip(s.start, s.actions)} for s in segments]
             return self.drives(desk, [s.start for s in segments], [len(s) for s in segments], shown)
         views, private = [], []
         longest = max(len(s) for s in segments)
         starts = [s.start for s in segments]
-        for i, rollouts in enumerate(world.rollouts(starts, longest, seed=zlib.crc32(query.query_id.encode()))):
-            shown, kept = desk.candidates([r.truncated(len(segments[i])) for r in rollouts], f"{query.query_id}/{i}")
+        for i, labelled in enumerate(desk.behaviours(starts, longest, zlib.crc32(query.query_id.encode()))):
+            truncated = [(label, r.truncated(len(segments[i]))) for label, r in labelled]
+            shown, kept = desk.candidates(truncated, f"{query.query_id}/{i}")
             views.append({"original": desk.clip(segments[i].start, segments[i].actions), "candidates": shown})
             private.append({"rollouts": kept})
         return views, private

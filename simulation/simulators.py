@@ -191,8 +191,21 @@ class MujocoSimulator:
         return np.asarray(obs, dtype=np.float64), float(reward), bool(terminated), bool(truncated)
 
     def render(self) -> np.ndarray:
-        """The current frame, ``(H, W, 3)`` uint8 (made with ``render_size``)."""
+        """The current frame, ``(H, W, 3)`` uint8 (made with ``render_size``), the camera over the
+        body the environment's camera config tracks."""
+        self._follow_tracked_body()
         return np.asarray(self.env.render(), dtype=np.uint8)
+
+    def _follow_tracked_body(self) -> None:
+        """Gymnasium's MuJoCo renderer uses a free camera, on which ``trackbodyid`` does nothing: its
+        view stays over the origin, and a restored state a few metres on (a cluster member, a late
+        segment) rendered as empty floor. Its look-at point moves with the body instead, its height kept."""
+        renderer = getattr(self.env.unwrapped, "mujoco_renderer", None)
+        body = (getattr(renderer, "default_cam_config", None) or {}).get("trackbodyid")
+        if renderer is None or body is None or body < 0:
+            return
+        viewer = renderer._get_viewer("rgb_array")
+        viewer.cam.lookat[:2] = self._data.xpos[body][:2]
 
     def close(self) -> None:
         self.env.close()

@@ -1,87 +1,14 @@
 "use strict";
 // The labelling page: takes the next task from the queue and shows its items one by one, with a
-// view per feedback type. Clips are JPEG sprite sheets played on canvases. While it holds a task it
-// sends a heartbeat, and gives the task back when it closes; the last answer can be undone for a
-// while (the server holds the query's reply until then).
+// view per feedback type. Clips are played by player.js, at the environment's real time unless the
+// person chose another speed, and the clips of an item that are compared on one clock. While it
+// holds a task it sends a heartbeat, and gives the task back when it closes; the last answer can be
+// undone for a while (the server holds the query's reply until then).
 
-const FPS = 20;
 const UNDO_MARGIN_S = 1;  // the page's window ends a little before the server's: an undo it offers is not too late
 const state = { task: null, index: null, shownAt: 0, keys: {}, goal: "", undo: null };
 const params = new URLSearchParams(location.search);
 const types = params.get("types") ? params.get("types").split(",") : null;
-
-function el(tag, attrs = {}, ...children) {
-  const node = document.createElement(tag);
-  for (const [k, v] of Object.entries(attrs)) {
-    if (k === "onclick") node.addEventListener("click", v); else if (k === "text") node.textContent = v; else node.setAttribute(k, v);
-  }
-  for (const child of children) node.appendChild(typeof child === "string" ? document.createTextNode(child) : child);
-  return node;
-}
-
-// --- clips ------------------------------------------------------------------------------------
-
-const sprites = {};
-function loadSprite(key) {
-  if (!sprites[key]) {
-    sprites[key] = (async () => {
-      const geometry = await api("GET", `/media/${key}.json`);
-      const image = new Image();
-      image.src = `/media/${key}.jpg`;
-      await image.decode();
-      return { geometry, image };
-    })();
-  }
-  return sprites[key];
-}
-
-function drawFrame(canvas, sprite, i) {
-  const g = sprite.geometry;
-  const col = i % g.columns, row = Math.floor(i / g.columns);
-  canvas.getContext("2d").drawImage(sprite.image, col * g.frame_width, row * g.frame_height,
-    g.frame_width, g.frame_height, 0, 0, canvas.width, canvas.height);
-}
-
-// A looping player with play/pause and a scrubber; `label` is shown above it.
-function clipPlayer(clip, label, scale = 1) {
-  const canvas = el("canvas", { "data-clip": clip.clip });
-  const slider = el("input", { type: "range", min: "0", value: "0" });
-  const play = el("button", { text: "❚❚" });
-  const box = el("div", { class: "clip panel" }, el("div", { text: label }), el("div", { class: "loading", text: "rendering…" }), canvas,
-    el("div", { class: "controls" }, play, slider));
-  let frame = 0, playing = true;
-  loadSprite(clip.clip).then((sprite) => {
-    const g = sprite.geometry;
-    canvas.width = g.frame_width * scale; canvas.height = g.frame_height * scale;
-    slider.max = String(g.frames - 1);
-    box.querySelector(".loading").remove();
-    box.dataset.loaded = "true";
-    drawFrame(canvas, sprite, 0);
-    const timer = setInterval(() => {
-      if (!document.body.contains(canvas)) { clearInterval(timer); return; }
-      if (!playing) return;
-      frame = (frame + 1) % g.frames; slider.value = String(frame); drawFrame(canvas, sprite, frame);
-    }, 1000 / FPS);
-    slider.addEventListener("input", () => { playing = false; play.textContent = "▶"; frame = Number(slider.value); drawFrame(canvas, sprite, frame); });
-  }).catch((e) => { box.querySelector(".loading").textContent = "could not load: " + e.message; });
-  play.addEventListener("click", () => { playing = !playing; play.textContent = playing ? "❚❚" : "▶"; });
-  return box;
-}
-
-// Small still frames of a clip (cluster members).
-function thumbnails(clipKey, steps, size = 64, most = 8) {
-  const box = el("div", { class: "thumbs" });
-  const pick = steps.length <= most ? steps : Array.from({ length: most }, (_, i) => steps[Math.floor(i * steps.length / most)]);
-  loadSprite(clipKey).then((sprite) => {
-    const g = sprite.geometry;
-    for (const step of pick) {
-      const c = el("canvas", { title: "step " + step });
-      c.height = size; c.width = Math.round(size * g.frame_width / g.frame_height);
-      drawFrame(c, sprite, Math.min(step, g.frames - 1)); box.appendChild(c);
-    }
-  });
-  return box;
-}
 
 // --- answering --------------------------------------------------------------------------------
 
@@ -181,13 +108,16 @@ function keyName(key) {
 
 // --- views per type ---------------------------------------------------------------------------
 
+// Each view returns the elements of one item. Clips compared with each other share a timeline.
 const views = {
   rating(item) {
     const scores = Array.from({ length: 10 }, (_, i) => [String(i + 1), i === 9 ? "0" : String(i + 1), i + 1]);
-    return [el("div", { class: "row" }, clipPlayer(item, "the behaviour")), buttons(scores)];
+    const clips = syncedClips([[item, { label: "the behaviour" }]]);
+    return [clips.row, clips.controls, buttons(scores)];
   },
   comparison(item) {
-    return [el("div", { class: "row" }, clipPlayer(item.first, "first"), clipPlayer(item.second, "second")),
+    const clips = syncedClips([[item.first, { label: "first" }], [item.second, { label: "second" }]]);
+    return [clips.row, clips.controls,
       buttons([["First is better ", "ArrowLeft", "first"], ["About equal ", "=", "equal"], ["Second is better ", "ArrowRight", "second"]])];
   },
   demonstration(item) {
@@ -198,29 +128,32 @@ const views = {
     if (item.drive) return driveView(item, true);
     return candidateView(item, true);
   },
-  description(item) { return regionView(item, true); },
+  description(item) { return regionView(item); },
   descriptive_preference(item) {
-    return [el("div", { class: "row" }, regionPanel(item.first, "first region"), regionPanel(item.second, "second region")),
+    const clips = syncedClips([[item.first, { label: "first segment" }], [item.second, { label: "second segment" }]]);
+    return [clips.row, clips.controls,
+      el("div", { class: "row" }, clusterPanel(item.first, "first region", clips.players[0]), clusterPanel(item.second, "second region", clips.players[1])),
       buttons([["First region is better ", "ArrowLeft", "first"], ["About equal ", "=", "equal"], ["Second region is better ", "ArrowRight", "second"]])];
   },
 };
 
 const hints = {
   rating: "How good is this behaviour? 1 = very bad, 10 = very good.",
-  comparison: "Which of the two behaviours is better?",
+  comparison: "Which of the two behaviours is better? Both play on one clock: the same step at the same time.",
   demonstration: "Show good behaviour from this state.",
   correction: "Show behaviour better than the original, from the same start.",
-  description: "Score each region of states (each cluster, shown by its frames in this segment): 1 = very bad, 10 = very good.",
+  description: "Score each region of states (each cluster: its steps in this segment, and its members nearest its centre elsewhere): 1 = very bad, 10 = very good.",
   descriptive_preference: "Which region of states (the clusters each segment passes through) is better?",
 };
 
 function candidateView(item, correcting) {
   const parts = [];
-  if (correcting) parts.push(el("div", { class: "row" }, clipPlayer(item.original, "original")));
-  else parts.push(el("div", { class: "row" }, clipPlayer(item.start, "start state", 0.5)));
-  const grid = el("div", { class: "row" });
-  item.candidates.forEach((c, i) => grid.appendChild(clipPlayer(c, `behaviour ${i + 1}`, 0.75)));
-  parts.push(el("p", { class: "hint", text: correcting ? "Choose the behaviour that is better than the original, or say none is." : "Choose the best behaviour." }), grid);
+  const entries = item.candidates.map((c, i) => [c, { label: `behaviour ${i + 1}`, source: c.source, scale: 0.75 }]);
+  if (correcting) entries.unshift([item.original, { label: "original", scale: 0.75 }]);
+  else parts.push(el("div", { class: "row" }, loopingClip(item.start, { label: "start state", scale: 0.5 })));
+  const clips = syncedClips(entries);
+  parts.push(el("p", { class: "hint", text: (correcting ? "Choose the behaviour that is better than the original, or say none is." : "Choose the best behaviour.")
+    + " All start from the same state and play on one clock." }), clips.row, clips.controls);
   const choices = item.candidates.map((_, i) => [`Behaviour ${i + 1} `, String(i + 1), { choice: i }]);
   if (correcting) choices.push(["None is better ", "n", { none: true }]);
   parts.push(buttons(choices));
@@ -252,7 +185,10 @@ function driveView(item, correcting) {
   state.keys.Enter = () => submit({ drive: true });
   const parts = [];
   const row = el("div", { class: "row" });
-  if (correcting) row.appendChild(clipPlayer(item.original, "original"));
+  if (correcting) {
+    const original = syncedClips([[item.original, { label: "original" }]]);
+    row.appendChild(el("div", {}, original.row, original.controls));
+  }
   row.appendChild(el("div", { class: "drive panel" }, el("div", { text: "your drive" }), image, status));
   parts.push(row, el("p", { class: "hint", text: `Drive with the keys, up to ${item.horizon} steps.` }), keys);
   const finish = el("div", { class: "answers" }, submitButton);
@@ -265,20 +201,40 @@ function driveView(item, correcting) {
   return parts;
 }
 
-function regionPanel(region, label) {
-  const panel = el("div", { class: "panel" }, clipPlayer(region, label));
-  for (const c of region.clusters) {
-    panel.appendChild(el("div", { class: "cluster" }, el("div", { text: `cluster ${c.cluster_id}: ${steps(c.steps.length)} here` }), thumbnails(region.clip, c.steps, 40, 6)));
-  }
-  return panel;
+function pairs(n) { return n === 1 ? "1 pair" : `${n.toLocaleString("en")} pairs`; }
+
+// One cluster: its steps in this segment (played on their own) and its members nearest its centre
+// elsewhere (each a short clip around the member's step, outlined), with its size.
+function clusterRow(region, c, scale) {
+  const here = loopingClip(region, { label: `here: ${steps(c.steps.length)}`, frames: c.steps, scale });
+  const members = (c.members || []).map((m, i) => loopingClip(m, { label: i === 0 ? "nearest its centre" : "next nearest", mark: m.mark, scale }));
+  const clips = el("div", { class: "members" }, here, ...members);
+  if (!members.length) clips.appendChild(el("div", { class: "hint", text: "no other member to show yet" }));
+  return el("div", { class: "cluster", "data-cluster": String(c.cluster_id) },
+    el("div", { class: "about" }, el("strong", { text: `cluster ${c.cluster_id}` }), el("br"),
+      el("span", { class: "hint", text: `${steps(c.steps.length)} here, ${pairs(c.size)} in all` })), clips);
+}
+
+function clusterPanel(region, label, segment) {
+  const rows = region.clusters.map((c) => clusterRow(region, c, 0.4));
+  rows.forEach((row, i) => row.addEventListener("click", () => {
+    rows.forEach((r, j) => r.classList.toggle("focused", i === j));
+    segment.highlight = new Set(region.clusters[i].steps); segment.show(segment.timeline.time, true);
+  }));
+  return el("div", { class: "panel region" }, el("div", { class: "label", text: `${label}: ${region.clusters.length} clusters` }), ...rows);
 }
 
 function regionView(item) {
   const scores = {};
   const rows = [];
   let focus = 0;
+  const segment = syncedClips([[item, { label: "the segment (the steps of the cluster in focus are outlined)" }]]);
   const submitButton = el("button", { class: "primary", text: "Submit scores ", disabled: "" }, el("kbd", { text: "Enter" }));
-  function setFocus(i) { focus = i; rows.forEach((r, j) => r.classList.toggle("focused", j === i)); }
+  function setFocus(i) {
+    focus = i; rows.forEach((r, j) => r.classList.toggle("focused", j === i));
+    const player = segment.players[0];
+    player.highlight = new Set(item.clusters[i].steps); player.show(player.timeline.time, true);
+  }
   function score(i, s) {
     scores[item.clusters[i].cluster_id] = s;
     rows[i].querySelectorAll(".scores button").forEach((b) => b.classList.toggle("chosen", Number(b.dataset.score) === s));
@@ -288,9 +244,8 @@ function regionView(item) {
   item.clusters.forEach((c, i) => {
     const scoreButtons = el("div", { class: "scores" });
     for (let s = 1; s <= 10; s++) scoreButtons.appendChild(el("button", { text: String(s), "data-score": String(s), onclick: () => score(i, s) }));
-    const row = el("div", { class: "cluster", "data-cluster": String(c.cluster_id) },
-      el("div", { text: `cluster ${c.cluster_id}`, style: "width:90px" }, el("br"), el("span", { class: "hint", text: `${steps(c.steps.length)} here, ${c.size} in all` })),
-      thumbnails(item.clip, c.steps), scoreButtons);
+    const row = clusterRow(item, c, 0.6);
+    row.appendChild(scoreButtons);
     row.addEventListener("click", () => setFocus(i));
     rows.push(row);
   });
@@ -299,7 +254,15 @@ function regionView(item) {
   submitButton.addEventListener("click", send);
   state.keys.Enter = send;
   setFocus(0);
-  return [el("div", { class: "row" }, clipPlayer(item, "the segment")), el("div", { class: "panel" }, ...rows), el("div", { class: "answers" }, submitButton)];
+  return [segment.row, segment.controls, el("div", { class: "panel" }, ...rows), el("div", { class: "answers" }, submitButton)];
+}
+
+// The real time of an item: the first clip's steps per second.
+function itemFps(item) {
+  for (const clip of [item, item.first, item.original, item.start, ...(item.candidates || [])]) {
+    if (clip && clip.fps) return clip.fps;
+  }
+  return null;
 }
 
 // --- flow -------------------------------------------------------------------------------------
@@ -314,6 +277,12 @@ function showItem(index) {
   document.getElementById("hint").textContent = `Goal: ${state.goal} ${hints[task.type]}`;
   const box = document.getElementById("item");
   box.replaceChildren(...views[task.type](item));
+  const fps = itemFps(item);
+  const playing = fps && !(item.drive && !item.original);  // a drive's start is a still
+  document.getElementById("playback").replaceChildren(...(playing ? [speedControl(fps)] : []));
+  state.keys.p = togglePlayback;
+  state.keys["["] = () => changeSpeed(-1);
+  state.keys["]"] = () => changeSpeed(1);
   box.dataset.type = task.type; box.dataset.task = task.task_id; box.dataset.index = String(index);
   document.getElementById("common").hidden = false;
   state.shownAt = performance.now();

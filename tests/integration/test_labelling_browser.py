@@ -4,8 +4,8 @@ A learner-side process (``oracle-ask --parallel``) sends one query of each type 
 ``labelling-server`` over Zenoh; the test opens the page, waits until the rendered clips are on
 screen, answers each type by clicking or with the keyboard, and the querying process receives every
 answer. A second server on highway-env takes a demonstration and a correction driven with the
-arrow keys. Screenshots of each page go to ``LABELLING_SCREENSHOTS`` when it is set (the ones in
-``docs/labelling/`` were made so).
+arrow keys. Screenshots of each page go to ``LABELLING_SCREENSHOTS`` when it is set (those in
+``docs/labelling/`` come from ``docs/labelling/make_screenshots.py``, with the shipped experts).
 """
 
 from __future__ import annotations
@@ -14,14 +14,17 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from network.asker import FeedbackClient
+from protocol import FeedbackType
 from tests.support import TEST_ENV
-from tests.support.servers import ServerProcess, running_labelling_server
+from tests.support.servers import ServerProcess, open_session, running_labelling_server
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 
@@ -37,6 +40,17 @@ CHROMIUM_ARGS = [
 ]
 ANSWER_TIMEOUT_MS = 120_000
 HIGHWAY_ENV = "highway-fast-v0"
+SAME_STEP = """() => {
+  const [a, b] = [...document.querySelectorAll('#item .clip')].map(c => c.player);
+  a.pause(); a.currentTime = 3.5 / a.fps;  // the clock of both (a segment that ended early holds its last frame)
+  const shown = [a, b].map(p => [p.currentTime, p.canvas.dataset.frame]);
+  a.play();
+  return [a.timeline === b.timeline, shown];
+}"""
+"""Seek a comparison's first clip to step 3: whether both clips are on one clock, and what each shows."""
+MEMBER_PAIRS = 7 * 500
+"""The calibration policies' pairs (4 checkpoints, 2 experts, random actions; 500 steps each) that
+the server runs again for cluster members."""
 
 pytestmark = pytest.mark.slow
 
@@ -89,9 +103,24 @@ def wait_for_item(page: Any, previous: str | None) -> tuple[str, str]:
     return str(box.get_attribute("data-type")), f"{box.get_attribute('data-task')}/{box.get_attribute('data-index')}"
 
 
+def wait_for_members(server: ServerProcess, timeout_s: float = 120.0) -> None:
+    """Until the server has run the calibration policies again (their pairs are cluster members)."""
+    with open_session(server) as session:
+        client = FeedbackClient(session, server.env_id)
+        deadline = time.monotonic() + timeout_s
+        pairs = 0
+        while pairs < MEMBER_PAIRS:
+            assert time.monotonic() < deadline, f"{pairs} pairs of cluster members after {timeout_s} s"
+            time.sleep(0.5)
+            status = client.status(server.answerer_id)
+            pairs = 0 if status is None else int(status.details.get("member_pairs", 0))
+
+
 def answered_lines(asker: subprocess.Popen[str]) -> dict[str, str]:
     output, _ = asker.communicate(timeout=120)
-    lines = {line.split()[0]: line for line in output.splitlines() if line.startswith("  ")}
+    types = {t.value for t in FeedbackType}  # one line per answered query (others: the segments, the scale)
+    answers = [line for line in output.splitlines() if line.startswith("  ") and line.split()[0] in types]
+    lines = {line.split()[0]: line for line in answers}
     assert asker.returncode == 0, output
     return lines
 
@@ -101,6 +130,7 @@ def test_people_answer_all_six_types_in_the_browser(
 ) -> None:
     workdir = tmp_path_factory.mktemp("labelling-browser")
     with running_labelling_server(workdir, "lab-browser", expert_dir=tiny_expert_dir) as server:
+        wait_for_members(server)
         asker = ask_in_background(
             server, TEST_ENV, "rating,comparison,demonstration,correction,description,descriptive_preference", 20
         )
@@ -115,17 +145,30 @@ def test_people_answer_all_six_types_in_the_browser(
             if kind not in seen:
                 screenshot(page, tmp_path, kind)
             seen[kind] = seen.get(kind, 0) + 1
+            rates = page.evaluate("() => [...document.querySelectorAll('#item .clip')].map(b => b.player.playbackRate)")
+            fps = page.evaluate("() => [...document.querySelectorAll('#item .clip')].map(b => b.player.fps)")
+            assert set(rates) == {1} and set(fps) == {125}, "Hopper's real time: 125 steps a second"
             if kind == "rating":
                 page.click("#item button[data-answer='7']")  # clicking
             elif kind == "comparison":
+                one_clock, shown = page.evaluate(SAME_STEP)
+                assert one_clock and shown[0] == shown[1] and shown[0][1] == "3", shown
                 page.keyboard.press("ArrowLeft")  # the keyboard shortcut for "first"
             elif kind in ("demonstration", "correction"):
                 assert page.locator("#item .clip").count() >= 3, "the start or original, and behaviours to choose from"
+                sources = page.locator("#item .clip .source").all_inner_texts()
+                assert len(set(sources)) == len(sources) >= 3 and "random actions" in sources, sources
+                assert any(s.startswith("checkpoint") for s in sources), sources
+                clips = page.locator("#item .clip:has(.source) canvas").evaluate_all(
+                    "cs => cs.map(c => c.dataset.clip)"
+                )
+                assert len(set(clips)) == len(clips), "every behaviour its own clip"
                 page.keyboard.press("1")
             elif kind == "description":
                 clusters = page.locator("#item .cluster[data-cluster]").count()
                 assert clusters >= 1
-                assert page.locator("#item .thumbs canvas").count() >= clusters, "member frames of every cluster"
+                assert page.locator("#item .cluster .members .clip").count() > clusters, "members of the clusters"
+                assert page.locator("#item .cluster .about").first.inner_text().endswith("in all")
                 for _ in range(clusters):
                     page.keyboard.press("6")
                 page.keyboard.press("Enter")
@@ -142,12 +185,14 @@ def test_people_answer_all_six_types_in_the_browser(
             "description",
             "descriptive_preference",
         }, lines
-        assert lines["rating"].rstrip().endswith("7, 7"), lines["rating"]
-        assert lines["comparison"].rstrip().endswith("first"), lines["comparison"]
+        assert lines["rating"].count("rating 7 of") == 2, lines["rating"]
+        assert "the first is better" in lines["comparison"], lines["comparison"]
         assert "a demonstration of" in lines["demonstration"], lines["demonstration"]
         assert "a corrected segment of" in lines["correction"], lines["correction"]
-        assert "clusters, region reward" in lines["description"], lines["description"]
-        assert "second (region rewards" in lines["descriptive_preference"], lines["descriptive_preference"]
+        assert "clusters; their judged reward" in lines["description"], lines["description"]
+        assert "the second is better (judged region rewards" in lines["descriptive_preference"], lines[
+            "descriptive_preference"
+        ]
         page.goto(server.web_url + "/")
         page.wait_for_function("() => document.getElementById('mine').textContent.includes('7 items')")
         screenshot(page, tmp_path, "queue_after")

@@ -27,13 +27,17 @@ from protocol import FeedbackType
 from tests.support import TEST_ENV
 
 ADA_PASSWORD = "ada's long password"
+CLIP_FPS = 30.0
+"""The real time of the stand-in's clips (steps per second)."""
 
 
 class ReadyClips:
-    """Every clip is rendered already: a few grey frames."""
+    """Every clip is rendered already: ``FRAMES`` frames of 24x32 px, each brighter than the last."""
+
+    FRAMES = 60
 
     def __init__(self) -> None:
-        frames = [np.full((24, 32, 3), 40 * i, dtype=np.uint8) for i in range(4)]
+        frames = [np.full((24, 32, 3), 4 * i, dtype=np.uint8) for i in range(self.FRAMES)]
         self.sprite: Future[Sprite] = Future()
         self.sprite.set_result(sprite_sheet(frames))
 
@@ -42,16 +46,20 @@ class ReadyClips:
 
 
 class StandInAnswerer:
-    """What the web app needs of ``HumanAnswerer``, for ratings (1-10) and comparisons."""
+    """What the web app needs of ``HumanAnswerer``: ratings (1-10), comparisons, scores of clusters
+    and choices of a behaviour."""
 
     env_id = TEST_ENV
-    feedback_types = (FeedbackType.RATING, FeedbackType.COMPARISON)
+    feedback_types = (FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.DEMONSTRATION,
+                      FeedbackType.DESCRIPTION)  # fmt: skip
 
     def __init__(self) -> None:
         self.renders = ReadyClips()
 
     def check_answer(self, task: Task, index: int, value: Any) -> Any:
         if value is None or (isinstance(value, int) and 1 <= value <= 10) or value in ("first", "second", "equal"):
+            return value
+        if isinstance(value, dict) and (isinstance(value.get("choice"), int) or isinstance(value.get("scores"), dict)):
             return value
         raise BoardError(400, f"not an answer: {value!r}")
 
@@ -69,14 +77,22 @@ class Lab:
     bob_invite: str
     labellers_path: Path
     ada_password: str = ADA_PASSWORD
+    clip_fps: float = CLIP_FPS
+    clip_frames: int = ReadyClips.FRAMES
+
+    def clip(self, key: str, **more: Any) -> dict[str, Any]:
+        """A clip as a view shows it (a key starting with ``clip``)."""
+        return {"clip": key, "steps": self.clip_frames - 1, "fps": self.clip_fps, **more}
 
     def app(self, secret: str | None = None) -> FastAPI:
         answerer: Any = StandInAnswerer()  # what the app uses of a HumanAnswerer
         return create_app(answerer, self.board, self.access, secret or self.secret, heartbeat_s=0.5)
 
-    def add(self, query_id: str, items: int = 1, kind: FeedbackType = FeedbackType.RATING) -> Task:
-        first, second = {"clip": "clip-1", "steps": 3}, {"clip": "clip-2", "steps": 3}
-        view = {"first": first, "second": second} if kind is FeedbackType.COMPARISON else first
+    def add(self, query_id: str, items: int = 1, kind: FeedbackType = FeedbackType.RATING, view: Any = None) -> Task:
+        """A task of ``items`` items, each shown as ``view`` (default: a clip of ``CLIP_FPS``, or two)."""
+        if view is None:
+            first, second = self.clip("clip-1"), self.clip("clip-2")
+            view = {"first": first, "second": second} if kind is FeedbackType.COMPARISON else first
         return self.board.add(Task(self.board.new_task_id(), kind, query_id, [view] * items, [{}] * items))
 
 
