@@ -142,6 +142,19 @@ def started_workers(pool: ProcessPoolExecutor, n_workers: int) -> None:
         ready.result(timeout=WORKER_START_S)
 
 
+def stop_workers(pool: ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
+    """Stop ``pool`` at once: work still waiting is cancelled, a worker still busy after half a
+    second is terminated (the executor has no ``terminate``; a clip or a run can take many seconds)."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.join(timeout=0.5)
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=timeout_s)
+
+
 def exit_with_parent(parent: int) -> None:
     """Exit this worker process when the server that started it (``parent``, its pid as the server
     passed it) dies, ``kill -9`` included: a worker busy with a clip or a run would otherwise go on
@@ -288,11 +301,4 @@ class RenderPool:
             self._back.clear()
         for future in waiting:
             future.cancel()
-        processes = list(getattr(self._pool, "_processes", {}).values())  # the executor has no terminate()
-        self._pool.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            process.join(timeout=0.5)
-            if process.is_alive():
-                process.terminate()
-        for process in processes:
-            process.join(timeout=timeout_s)
+        stop_workers(self._pool, timeout_s)

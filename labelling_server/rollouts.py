@@ -21,7 +21,7 @@ import numpy as np
 from common.threads import BACKGROUND_NICE
 from experts.loading import Expert, load_expert
 from labelling_server.members import Piece
-from labelling_server.render import exit_with_parent, started_workers
+from labelling_server.render import exit_with_parent, started_workers, stop_workers
 from protocol import SimState
 from simulation.simulators import Rollout, Simulator, make_simulator, rollout_batch
 
@@ -157,10 +157,4 @@ class RolloutPool:
 
     def close(self) -> None:
         """Stop at once: work still waiting is cancelled, work under way is not waited for."""
-        processes = list(getattr(self._pool, "_processes", {}).values())  # the executor has no terminate()
-        self._pool.shutdown(wait=False, cancel_futures=True)
-        for process in processes:
-            process.join(timeout=0.5)
-            if process.is_alive():
-                process.terminate()
-            process.join(timeout=5)
+        stop_workers(self._pool)

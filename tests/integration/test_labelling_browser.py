@@ -24,20 +24,11 @@ import pytest
 from network.asker import FeedbackClient
 from protocol import FeedbackType
 from tests.support import TEST_ENV
+from tests.support.browser import chromium
 from tests.support.servers import ServerProcess, open_session, running_labelling_server
 
-playwright_api = pytest.importorskip("playwright.sync_api")
+pytest.importorskip("playwright.sync_api")
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 ANSWER_TIMEOUT_MS = 120_000
 HIGHWAY_ENV = "highway-fast-v0"
 SAME_STEP = """() => {
@@ -57,12 +48,8 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"no Chromium at {CHROMIUM}: .ci/run installs Debian's chromium package")
-    with playwright_api.sync_playwright() as p:
-        launched = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    with chromium() as launched:
         yield launched
-        launched.close()
 
 
 def ask_in_background(server: ServerProcess, env_id: str, types: str, length: int) -> subprocess.Popen[str]:
