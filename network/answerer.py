@@ -75,15 +75,6 @@ class ServiceConfig:
     zenoh_config_file: str | None = None
     """Zenoh's own JSON5 configuration (TLS, authentication, access control), under the above."""
 
-    def zenoh(self) -> zenoh.Config:
-        """The configuration of this answerer's Zenoh session (``zenoh_config``'s layers)."""
-        return zenoh_config(self.mode, self.listen, self.connect, self.zenoh_config_file)
-
-    def endpoints(self) -> str:
-        """Where the session listens, else where it connects, in words (for the "ready" line)."""
-        config = self.zenoh()
-        found = json.loads(config.get_json("listen/endpoints")) or json.loads(config.get_json("connect/endpoints"))
-        return ", ".join(found) if isinstance(found, list) else json.dumps(found)
     max_pending: int = 64
     """Queries queued or in progress before new ones are answered ``overloaded``."""
     n_threads: int = 8
@@ -95,6 +86,10 @@ class ServiceConfig:
     default is 0.005). A thread that needs the interpreter while another computes (a k-means
     update, a publication) waits up to this long for it; 1 ms keeps that wait below a Zenoh round
     trip."""
+
+    def zenoh(self) -> zenoh.Config:
+        """The configuration of this answerer's Zenoh session (``zenoh_config``'s layers)."""
+        return zenoh_config(self.mode, self.listen, self.connect, self.zenoh_config_file)
 
 
 class ServiceStats:

@@ -11,7 +11,6 @@ tcp/<router>:7447`` (peers behind a router do not hear each other with gossip sc
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import threading
@@ -20,7 +19,7 @@ from collections.abc import Sequence
 import zenoh
 
 from network.server_cli import STOP_POLL_S, add_zenoh_arguments, configure_logging, run_server
-from network.zenoh_config import endpoints_or_default, zenoh_config
+from network.zenoh_config import endpoints_of, endpoints_or_default, zenoh_config
 
 log = logging.getLogger("rlhf_router")
 
@@ -43,9 +42,7 @@ def router_config(args: argparse.Namespace) -> zenoh.Config:
 
 def serve(config: zenoh.Config, stop: threading.Event) -> None:
     with zenoh.open(config) as session:
-        log.info(
-            "router %s routing on %s", session.info.zid(), ", ".join(json.loads(config.get_json("listen/endpoints")))
-        )
+        log.info("router %s routing on %s", session.info.zid(), endpoints_of(config))
         while not stop.wait(STOP_POLL_S):
             pass
     log.info("stopped")

@@ -130,6 +130,12 @@ def zenoh_config(
     return config
 
 
+def endpoints_of(config: zenoh.Config) -> str:
+    """Where a session of ``config`` listens, else where it connects, in words (a "ready" line)."""
+    found = json.loads(config.get_json("listen/endpoints")) or json.loads(config.get_json("connect/endpoints"))
+    return ", ".join(found) if isinstance(found, list) else json.dumps(found)
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free now (for tests, benchmarks and the demo)."""
     with socket.socket() as s:

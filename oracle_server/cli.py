@@ -23,6 +23,7 @@ from network.server_cli import (
     run_server,
     service_config_from_args,
 )
+from network.zenoh_config import endpoints_of
 from oracle_server.config import OracleConfig
 
 log = logging.getLogger("oracle_server")
@@ -65,7 +66,8 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
     effective = oracle_config.world.env_state_dir / "oracle_config.toml"
     save_text(effective, settings.to_toml(oracle_config))  # oracle-server --config reads it back
     try:
-        with zenoh.open(service_config.zenoh()) as session:
+        zenoh_config = service_config.zenoh()  # read once: the session and the ready line
+        with zenoh.open(zenoh_config) as session:
             service = AnswererService(oracle, service_config)
             service.start(session)
             log.info(
@@ -74,7 +76,7 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
                 oracle_config.env_id,
                 ", ".join(t.value for t in oracle.feedback_types),
                 service_config.answerer_id,
-                service_config.endpoints(),
+                endpoints_of(zenoh_config),
             )
             try:
                 next_save = time.monotonic() + service_config.status_period_s

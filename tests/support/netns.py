@@ -41,6 +41,11 @@ def _ip(*args: str) -> None:
         raise OSError(f"ip {' '.join(args)}: {done.stderr.strip()}")
 
 
+def _pids_in(namespace: str) -> list[int]:
+    done = subprocess.run(["ip", "netns", "pids", namespace], capture_output=True, text=True)
+    return [int(pid) for pid in done.stdout.split()]
+
+
 class Lab:
     """A hub namespace and ``machines`` joined to it (see the module's docstring).
 
@@ -104,8 +109,7 @@ class Lab:
         return subprocess.run(self.command(machine, argv), capture_output=True, text=True, timeout=timeout)
 
     def pids(self, machine: str) -> list[int]:
-        done = subprocess.run(["ip", "netns", "pids", self._namespace(machine)], capture_output=True, text=True)
-        return [int(pid) for pid in done.stdout.split()]
+        return _pids_in(self._namespace(machine))
 
     def kill(self, machine: str) -> None:
         """Cut ``machine`` off: SIGKILL every process in it, then remove its namespace and link."""
@@ -127,7 +131,7 @@ class Lab:
                 with contextlib.suppress(processes.ServerDidNotStop):
                     processes.stop(process, 10)
         for namespace in reversed(self._made):
-            for pid in self.pids(namespace.removeprefix(f"{self.prefix}-")):
+            for pid in _pids_in(namespace):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
             with contextlib.suppress(OSError):
