@@ -20,6 +20,8 @@ CONFIGS: dict[str, list[str]] = {
     # H3/H4: demonstrations and corrections passed their own items while ranking the agent backwards.
     "mix_gate_others": ["--types", "all", "--gate-on-others-only"],
     "mix_round_robin_gate_others": ["--types", "all", "--type-choice", "round_robin", "--gate-on-others-only"],
+    # H6: the early phase, when no type's model ranks the agent yet: front-load the budget.
+    "mix_decreasing": ["--types", "all", "--schedule", "decreasing"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, the uncertainty type choice,
 disagreement segment choice, inverse-variance combination."""
