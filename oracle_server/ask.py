@@ -246,9 +246,12 @@ class AnswerExplainer:
         names = f"{self._name(first)} vs {self._name(second)}"
         if judged is None:
             return f"{names}: skipped (both regions too poor to judge)"
-        return f"{names}: " + self._preferred(
-            judged.preference, judged.first.reward, judged.second.reward, "judged region rewards per step"
-        )
+        what = "judged region rewards per step"
+        if judged.sampled:
+            what = (
+                f"judged rewards per step of the sampled clusters {judged.first_cluster} and {judged.second_cluster}:"
+            )
+        return f"{names}: " + self._preferred(judged.preference, *judged.rewards, what)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

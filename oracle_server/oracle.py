@@ -20,7 +20,7 @@ import numpy as np
 from common.files import quarantine, save_npz
 from ground_truth.calibration import ReturnWindow
 from ground_truth.world import World
-from oracle_server.config import OracleConfig
+from oracle_server.config import DescriptivePreferenceVariant, OracleConfig
 from oracle_server.teacher import Teacher
 from protocol import (
     ComparisonQuery,
@@ -215,12 +215,16 @@ class Oracle:
         rng = self.teacher.rng(query.query_id)
         describe, threshold, scale = self._describer(rng)
         descriptions = [describe(s) for s in segments]
-        values = np.array([d.reward for d in descriptions])
+        clusters: list[int | None] = [None] * len(descriptions)
+        if self.config.descriptive_preference is DescriptivePreferenceVariant.SAMPLED_CLUSTERS:
+            clusters = list(sample_clusters(descriptions, rng))
+        values = np.array([judged_reward(d, c) for d, c in zip(descriptions, clusters, strict=True)])
         # Values are already noisy (per cluster, in describe): no second perturbation here.
         preferences = self._prefer_pairs(values, values, scale, threshold, rng)
+        sides = zip(descriptions[::2], descriptions[1::2], clusters[::2], clusters[1::2], strict=True)
         items = tuple(
-            None if p is None else DescriptivePreference(p, descriptions[2 * i], descriptions[2 * i + 1])
-            for i, p in enumerate(preferences)
+            None if p is None else DescriptivePreference(p, first, second, first_cluster, second_cluster)
+            for p, (first, second, first_cluster, second_cluster) in zip(preferences, sides, strict=True)
         )
         self.observe(segments, rewards, None)
         return DescriptivePreferenceReply(query_id=query.query_id, answerer=self.answerer_id, preferences=items)
@@ -303,6 +307,7 @@ class Oracle:
             "rating_std": bins.std,
             "equal_fraction": self.config.teacher.equal_fraction,
             "max_query_steps": self.config.max_query_steps,
+            "descriptive_preference": self.config.descriptive_preference.value,
             "beta": self.config.teacher.beta,
             "teacher_seed": self.config.teacher.seed,
             "answered": counts,
@@ -340,6 +345,17 @@ class Oracle:
             zipfile.BadZipFile,
         ) as error:  # InvalidWindowState: a ValueError
             quarantine(self._window_path, f"{type(error).__name__}: {error}")
+
+
+def sample_clusters(descriptions: Sequence[Description], rng: np.random.Generator) -> tuple[int, ...]:
+    """One cluster id of each description, uniformly among its clusters: the paper samples clusters,
+    not steps, so a cluster the segment passes once counts as much as one it stays in."""
+    return tuple(int(d.cluster_ids[rng.integers(len(d.cluster_ids))]) for d in descriptions)
+
+
+def judged_reward(description: Description, cluster: int | None) -> float:
+    """The judged per-step reward of ``cluster`` of ``description``, or of its whole region (None)."""
+    return description.reward if cluster is None else float(description.rewards[description.row(cluster)])
 
 
 def simulated_steps(query: Query, n_experts: int) -> int:

@@ -10,6 +10,7 @@ from protocol.keys import DEFAULT_NAMESPACE, Keys
 from protocol.kinds import ACTING_TYPES, KINDS, PAIR_TYPES, QUERY_TYPES, Asked, Kind, Training, kind_of
 from protocol.messages import (
     SCHEMA_VERSION,
+    SCHEMA_VERSIONS,
     AnswererStatus,
     Backend,
     ClusterDescription,
@@ -37,6 +38,7 @@ from protocol.messages import (
     Reply,
     Segment,
     SimState,
+    schema_version_of,
 )
 
 __all__ = [
@@ -48,6 +50,7 @@ __all__ = [
     "QUERY_TYPES",
     "REPLY_KINDS",
     "SCHEMA_VERSION",
+    "SCHEMA_VERSIONS",
     "AnswerError",
     "AnswererStatus",
     "Asked",
@@ -88,4 +91,5 @@ __all__ = [
     "decode",
     "encode",
     "kind_of",
+    "schema_version_of",
 ]

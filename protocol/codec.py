@@ -1,6 +1,6 @@
 """The codec: messages to plain msgpack bytes and back. No pickle anywhere.
 
-Wire form of every message: a msgpack map ``{"schema": 1, "kind": "<kind>", ...fields}``;
+Wire form of every message: a msgpack map ``{"schema": 3, "kind": "<kind>", ...fields}``;
 arrays are maps ``{"dtype", "shape", "data"}`` (see ``protocol.arrays``). Decoding checks the size
 limit before parsing, the schema version and kind before the fields, and turns every failure into
 one ``DecodeError`` whose ``code`` says what class of problem it was.
@@ -22,7 +22,7 @@ from protocol.errors import DecodeError, ErrorCode, ProtocolError
 from protocol.kinds import KINDS, Asked, Kind
 from protocol.limits import MAX_ARRAY_ELEMENTS, MAX_ITEMS, MAX_MESSAGE_BYTES, MAX_STRING_LENGTH
 from protocol.messages import (
-    SCHEMA_VERSION,
+    SCHEMA_VERSIONS,
     AnswererStatus,
     Backend,
     Correction,
@@ -37,6 +37,8 @@ from protocol.messages import (
     Reply,
     Segment,
     SimState,
+    check_schema_version,
+    schema_version_of,
 )
 
 # --- parts -------------------------------------------------------------------------------------
@@ -120,20 +122,31 @@ def _correction_from_wire(wire: Any) -> Correction:
     return Correction(segment=None if fields["segment"] is None else _segment_from_wire(fields["segment"]))
 
 
+_JUDGED_CLUSTERS = ("first_cluster", "second_cluster")
+"""Optional fields of a descriptive preference (version 4): absent when the regions were judged."""
+
+
 def _descriptive_preference_to_wire(item: DescriptivePreference) -> dict[str, Any]:
-    return {
+    wire: dict[str, Any] = {
         "preference": item.preference.value,
         "first": _description_to_wire(item.first),
         "second": _description_to_wire(item.second),
     }
+    if item.sampled:  # left out otherwise: a region preference keeps its version-3 bytes
+        wire.update(first_cluster=item.first_cluster, second_cluster=item.second_cluster)
+    return wire
 
 
 def _descriptive_preference_from_wire(wire: Any) -> DescriptivePreference:
-    fields = _map("preference", wire, required={"preference", "first", "second"})
+    fields = _map("preference", wire, required={"preference", "first", "second"}, optional=set(_JUDGED_CLUSTERS))
+    clusters = {name: fields[name] for name in _JUDGED_CLUSTERS if name in fields}
+    if any(value is None for value in clusters.values()):
+        raise DecodeError("preference: first_cluster and second_cluster are integers, never nil (absent: the regions)")
     return DescriptivePreference(
         preference=_enum("preference", Preference, fields["preference"]),
         first=_description_from_wire(fields["first"]),
         second=_description_from_wire(fields["second"]),
+        **clusters,
     )
 
 
@@ -337,6 +350,9 @@ def _plain(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} cannot travel")
 
 
+_SPOKEN = " and ".join(map(str, SCHEMA_VERSIONS))
+"""The versions this side reads, as the mismatch error says them."""
+
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_plain)
 """Writes the same bytes as ``msgpack.packb(..., use_bin_type=True)`` (the golden-bytes tests hold
 it to that), in a third of the time; thread-safe, as the decoder in ``wire_structs``."""
@@ -350,7 +366,7 @@ def encode(message: Message) -> bytes:
             ``MAX_MESSAGE_BYTES``.
     """
     try:
-        data = _ENCODER.encode({"schema": SCHEMA_VERSION, **_to_wire(message)})
+        data = _ENCODER.encode({"schema": schema_version_of(message), **_to_wire(message)})
     except TypeError as error:  # only reachable by a message built around its constructor's checks
         raise ProtocolError(f"cannot encode {type(message).__name__}: {error}") from None
     if len(data) > MAX_MESSAGE_BYTES:
@@ -420,12 +436,14 @@ def _checked_decode(data: bytes) -> Message:
         if not isinstance(wire, dict):
             raise DecodeError("a message must be a msgpack map")
         schema = wire.pop("schema", None)
-        if type(schema) is not int or schema != SCHEMA_VERSION:
+        if type(schema) is not int or schema not in SCHEMA_VERSIONS:
             raise DecodeError(
-                f"schema version {schema!r} is not supported; this side speaks {SCHEMA_VERSION}",
+                f"schema version {schema!r} is not supported; this side speaks {_SPOKEN}",
                 code=ErrorCode.SCHEMA_VERSION_MISMATCH,
             )
-        return _from_wire(wire)
+        message = _from_wire(wire)
+        check_schema_version(schema, message)
+        return message
     except ProtocolError as error:
         raise DecodeError(error.message, code=error.code, query_id=query_id) from None
     except (TypeError, ValueError, KeyError, AttributeError) as error:

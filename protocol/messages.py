@@ -20,8 +20,12 @@ from protocol.arrays import check_array
 from protocol.errors import ErrorCode, ValidationError
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS, MAX_STATUS_DETAILS, MAX_STRING_LENGTH
 
-SCHEMA_VERSION = 3
-"""Version of the message schema. Answerers reply ``schema_version_mismatch`` to any other."""
+SCHEMA_VERSION = 4
+"""Version of the message schema (docs/protocol.md § 9): the newest this side reads and writes."""
+SCHEMA_VERSIONS = (3, 4)
+"""The versions this side reads; answerers reply ``schema_version_mismatch`` to any other. A
+message is written in the lowest version that carries it (``schema_version_of``), so a peer of
+version 3 still reads every message but those naming what version 4 added."""
 
 _ID_PATTERN = re.compile(r"[A-Za-z0-9_.:\-]+")
 
@@ -417,6 +421,17 @@ class Description:
         rows = np.searchsorted(self.cluster_ids, self.assignments)
         return float(self.rewards[rows].mean())
 
+    def row(self, cluster_id: int) -> int:
+        """The row of cluster ``cluster_id`` in the columns.
+
+        Raises:
+            KeyError: the cluster is not described here.
+        """
+        row = int(np.searchsorted(self.cluster_ids, cluster_id))
+        if row == len(self.cluster_ids) or self.cluster_ids[row] != cluster_id:
+            raise KeyError(cluster_id)
+        return row
+
 
 @dataclass(frozen=True)
 class Correction:
@@ -436,11 +451,24 @@ class Correction:
 
 @dataclass(frozen=True)
 class DescriptivePreference:
-    """Which of two regions is better, with the descriptions the judgement rests on."""
+    """Which of two regions is better, or of one cluster of each (the paper's sampled clusters),
+    with the descriptions the judgement rests on.
+
+    Attributes:
+        preference: which side is better, or neither clearly.
+        first: the description of the pair's first segment.
+        second: the description of the pair's second segment.
+        first_cluster: the cluster of ``first`` that was judged, one of its ``cluster_ids``; None
+            when the whole regions were (schema version 4).
+        second_cluster: the cluster of ``second`` that was judged; named exactly when
+            ``first_cluster`` is.
+    """
 
     preference: Preference
     first: Description
     second: Description
+    first_cluster: int | None = None
+    second_cluster: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.preference, Preference):
@@ -449,6 +477,41 @@ class DescriptivePreference:
             )
         if not isinstance(self.first, Description) or not isinstance(self.second, Description):
             raise ValidationError("preference: first and second must be Descriptions")
+        if (self.first_cluster is None) != (self.second_cluster is None):
+            raise ValidationError(
+                "preference: first_cluster and second_cluster name the judged cluster of each side: both or neither"
+            )
+        for name, cluster, description in (
+            ("first_cluster", self.first_cluster, self.first),
+            ("second_cluster", self.second_cluster, self.second),
+        ):
+            if cluster is None:
+                continue
+            cluster_id = _check_int(f"preference.{name}", cluster, minimum=0)
+            try:
+                description.row(cluster_id)
+            except KeyError:
+                side = name.split("_")[0]
+                raise ValidationError(
+                    f"preference.{name}: cluster {cluster_id} is not among the {side} description's cluster_ids"
+                ) from None
+            object.__setattr__(self, name, cluster_id)
+
+    @property
+    def sampled(self) -> bool:
+        """Whether one named cluster of each side was judged, not the whole regions."""
+        return self.first_cluster is not None
+
+    @property
+    def rewards(self) -> tuple[float, float]:
+        """The two judged per-step rewards the preference compares: the named clusters', or the
+        regions' (the mean over each segment's pairs of their cluster's reward)."""
+        if self.first_cluster is None or self.second_cluster is None:
+            return self.first.reward, self.second.reward
+        return (
+            float(self.first.rewards[self.first.row(self.first_cluster)]),
+            float(self.second.rewards[self.second.row(self.second_cluster)]),
+        )
 
 
 @dataclass(frozen=True)
@@ -638,3 +701,29 @@ def _check_details(name: str, value: object, *, depth: int) -> None:
 
 
 Message = Query | Reply | ErrorReply | FeedbackRecord | AnswererStatus
+
+
+_ADDED_IN = {4: "first_cluster and second_cluster (the judged clusters of a descriptive preference)"}
+"""What each version added that an older one cannot carry."""
+
+
+def schema_version_of(message: Message) -> int:
+    """The lowest schema version that carries ``message``: 4 where a descriptive preference names
+    its judged clusters, 3 otherwise (a record: that of its query and reply)."""
+    if isinstance(message, FeedbackRecord):
+        return max(schema_version_of(message.query), schema_version_of(message.reply))
+    if isinstance(message, DescriptivePreferenceReply) and any(
+        p is not None and p.sampled for p in message.preferences
+    ):
+        return 4
+    return SCHEMA_VERSIONS[0]
+
+
+def check_schema_version(schema: int, message: Message) -> None:
+    """Raise ``ValidationError`` if a message read as version ``schema`` holds what only a later one has
+    (to version 3, the fields 4 added are unknown fields)."""
+    needed = schema_version_of(message)
+    if schema < needed:
+        raise ValidationError(
+            f"schema: version {schema} has no {_ADDED_IN[needed]}; send this message as version {needed}"
+        )

@@ -24,7 +24,7 @@ from protocol.arrays import WIRE_DTYPES
 from protocol.errors import ErrorCode
 from protocol.limits import MAX_ARRAY_DIMS, MAX_ITEMS
 from protocol.messages import (
-    SCHEMA_VERSION,
+    SCHEMA_VERSIONS,
     Backend,
     ComparisonQuery,
     ComparisonReply,
@@ -47,6 +47,7 @@ from protocol.messages import (
     RatingReply,
     Segment,
     SimState,
+    check_schema_version,
 )
 
 UNSET = msgspec.UNSET
@@ -99,6 +100,8 @@ class WireDescriptivePreference(_Map):
     preference: Preference
     first: WireDescription
     second: WireDescription
+    first_cluster: int | _Unset = UNSET
+    second_cluster: int | _Unset = UNSET
 
 
 _Pair = tuple[WireSegment, WireSegment]
@@ -252,7 +255,11 @@ def _correction(wire: WireCorrection) -> Correction:
 
 def _descriptive_preference(wire: WireDescriptivePreference) -> DescriptivePreference:
     return DescriptivePreference(
-        preference=wire.preference, first=_description(wire.first), second=_description(wire.second)
+        preference=wire.preference,
+        first=_description(wire.first),
+        second=_description(wire.second),
+        first_cluster=None if wire.first_cluster is UNSET else wire.first_cluster,  # type: ignore[arg-type]
+        second_cluster=None if wire.second_cluster is UNSET else wire.second_cluster,  # type: ignore[arg-type]
     )
 
 
@@ -338,6 +345,8 @@ def decode_valid(data: bytes) -> Message:
             message); the caller then runs the checking decoder, which says what is wrong.
     """
     wire = _DECODER.decode(data)
-    if type(wire.schema) is not int or wire.schema != SCHEMA_VERSION:
+    if type(wire.schema) is not int or wire.schema not in SCHEMA_VERSIONS:
         raise ValueError("no schema field, or another version")
-    return _message(wire)
+    message = _message(wire)
+    check_schema_version(wire.schema, message)
+    return message

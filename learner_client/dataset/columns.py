@@ -49,7 +49,7 @@ def nested(arrays: Sequence[np.ndarray | None], ndim: int, value_type: pa.DataTy
         lengths = [np.full(int(np.prod(a.shape[:level])), a.shape[level]) for a in present]
         values = pa.ListArray.from_arrays(_offsets(np.concatenate(lengths) if lengths else []), values)
     outer = [0 if a is None else len(a) for a in arrays]
-    return pa.ListArray.from_arrays(_offsets(outer), values, mask=pa.array([a is None for a in arrays]))
+    return pa.ListArray.from_arrays(_offsets(outer), values, mask=pa.array([a is None for a in arrays], pa.bool_()))
 
 
 def _offsets(lengths: Sequence[int] | np.ndarray) -> pa.Array:

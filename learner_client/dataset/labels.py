@@ -148,6 +148,16 @@ def _descriptive_preference(rows: list[ItemRow], obs_ndim: int) -> list[Column]:
         Column("first_segment_id", _ids(rows, Role.FIRST), "the segment naming the first region"),
         Column("second_segment_id", _ids(rows, Role.SECOND), "the segment naming the second region"),
         _preference(rows),
+        Column(
+            "first_cluster",
+            pa.array([None if a is None else a.first_cluster for a in answers], pa.int64()),
+            "the cluster of the first description the preference judged (null: it judged the whole regions)",
+        ),
+        Column(
+            "second_cluster",
+            pa.array([None if a is None else a.second_cluster for a in answers], pa.int64()),
+            "the cluster of the second description the preference judged (null: it judged the whole regions)",
+        ),
         *description_columns([None if a is None else a.first for a in answers], "first_", obs_ndim),
         *description_columns([None if a is None else a.second for a in answers], "second_", obs_ndim),
     ]

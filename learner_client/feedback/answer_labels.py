@@ -20,9 +20,10 @@ class ItemLabel:
         preference: which side is better (comparisons, descriptive preferences).
         found: whether better behaviour was shown (corrections).
         steps: steps of the behaviour shown (demonstrations, corrections that found some).
-        reward: the judged per-step reward of the described region (descriptions), of the first
-            region (descriptive preferences).
-        second_reward: the judged per-step reward of the second region (descriptive preferences).
+        reward: the judged per-step reward of the described region (descriptions); of what a
+            descriptive preference compared first: the first region, or the first cluster it names.
+        second_reward: the judged per-step reward of the second region or named cluster
+            (descriptive preferences).
     """
 
     item: int
@@ -57,6 +58,6 @@ def _label(item: int, answer: object) -> ItemLabel:
         case Description():
             return ItemLabel(item, False, reward=answer.reward)
         case DescriptivePreference():
-            return ItemLabel(item, False, preference=answer.preference, reward=answer.first.reward,
-                             second_reward=answer.second.reward)  # fmt: skip
+            first, second = answer.rewards  # what the preference compared: regions, or the named clusters
+            return ItemLabel(item, False, preference=answer.preference, reward=first, second_reward=second)
     raise TypeError(f"item {item}: no label for a {type(answer).__name__}")

@@ -21,6 +21,7 @@ import numpy as np
 from learner_client.reward.model import FeatureEncoder
 from protocol import (
     Description,
+    DescriptivePreference,
     FeedbackType,
     Preference,
     Query,
@@ -72,6 +73,21 @@ def _description_set(encoder: FeatureEncoder, description: Description) -> PairS
     counts = np.bincount(rows, minlength=len(description.cluster_ids)).astype(np.float32)
     features = encoder.raw(description.mean_observations, description.mean_actions)
     return PairSet(features, counts / max(counts.sum(), 1.0))
+
+
+def _cluster_set(encoder: FeatureEncoder, description: Description, cluster_id: int) -> PairSet:
+    """One described cluster alone: its mean (observation, action), as a description's item is."""
+    row = description.row(cluster_id)
+    features = encoder.raw(description.mean_observations[row : row + 1], description.mean_actions[row : row + 1])
+    return PairSet(features, np.ones(1, np.float32))
+
+
+def _judged_sets(encoder: FeatureEncoder, judged: DescriptivePreference) -> tuple[PairSet, PairSet]:
+    """What a descriptive preference judged: the two named clusters, or else the two regions."""
+    if judged.first_cluster is None or judged.second_cluster is None:
+        return _description_set(encoder, judged.first), _description_set(encoder, judged.second)
+    first = _cluster_set(encoder, judged.first, judged.first_cluster)
+    return first, _cluster_set(encoder, judged.second, judged.second_cluster)
 
 
 Labeller = Callable[[Query, Reply, FeatureEncoder, LabelledItems, RandomRollout | None], None]
@@ -159,7 +175,7 @@ def _descriptive_preference_items(
         if judged is None:
             items.unlabelled += 1
             continue
-        first, second = _description_set(encoder, judged.first), _description_set(encoder, judged.second)
+        first, second = _judged_sets(encoder, judged)
         items.pairwise.append((first, second, PREFERENCE_TARGET[judged.preference]))
 
 

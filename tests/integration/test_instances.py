@@ -228,3 +228,26 @@ def test_a_server_without_experts_rates_but_cannot_demonstrate_or_correct(
         assert len(rating.ratings) == 2 and all(r is not None and 1 <= r <= 10 for r in rating.ratings)
         after = client.status(aid)
         assert after is not None and after.details["errors"] == {"no_expert_available": 2}
+
+
+@pytest.mark.slow
+def test_a_server_of_sampled_cluster_preferences_names_the_two_clusters_it_compared(
+    tmp_path: Path, segments: list[p.Segment]
+) -> None:
+    aid = "it-sampled-clusters"
+    args = ("--descriptive-preference", "sampled-clusters", *NO_EXPERTS)
+    with running_server(tmp_path, aid, expert_dir=None, args=args) as server, open_session(server) as session:
+        client = FeedbackClient(session, TEST_ENV)
+        status = client.status(aid)
+        assert status is not None and status.details["descriptive_preference"] == "sampled-clusters"
+        pairs = ((segments[0], segments[1]), (segments[2], segments[3]), (segments[3], segments[0]))
+        query = p.DescriptivePreferenceQuery("it-sampled", TEST_ENV, pairs=pairs)
+        reply = client.ask(query, aid)
+        assert isinstance(reply, p.DescriptivePreferenceReply), reply
+        for item in reply.preferences:
+            assert item is not None and item.first_cluster is not None and item.second_cluster is not None
+            assert item.first_cluster in item.first.cluster_ids and item.second_cluster in item.second.cluster_ids
+            first, second = item.rewards  # the named clusters' judged rewards, not the regions'
+            # beta 0: a side is preferred only if its cluster's reward is the higher (equal within the margin)
+            assert item.preference is p.Preference.EQUAL or (item.preference is p.Preference.FIRST) == (first > second)
+        assert p.encode(client.ask(query, aid)) == p.encode(reply)  # the same query: the same reply, remembered

@@ -58,7 +58,7 @@ def test_a_config_file_sits_under_the_options(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("text", "fragment"),
-    [('budgett = 3\n', "unknown setting budgett"), ('budget = "lots"\n', "budget"), ("budget = \n", "run.toml")],
+    [("budgett = 3\n", "unknown setting budgett"), ('budget = "lots"\n', "budget"), ("budget = \n", "run.toml")],
 )
 def test_a_bad_config_file_exits_2_naming_the_file_and_key(
     tmp_path: Path, text: str, fragment: str, capsys: pytest.CaptureFixture[str]
@@ -80,10 +80,13 @@ def test_the_effective_config_reads_back_to_the_same_config(tmp_path: Path) -> N
 
 def test_the_oracles_effective_config_reads_back_to_the_same_config(tmp_path: Path) -> None:
     from oracle_server.cli import configs_from_args
+    from oracle_server.config import DescriptivePreferenceVariant
 
     config, _, _ = configs_from_args(["--env", "Hopper-v5", "--no-experts", "--beta", "0.5", "--rationality", "2",
-                                      "--types", "rating,comparison", "--clusters", "50"])  # fmt: skip
+                                      "--types", "rating,comparison", "--clusters", "50",
+                                      "--descriptive-preference", "sampled-clusters"])  # fmt: skip
     assert config.world.expert_dir is None and config.teacher.rationality == 2.0 and config.world.n_clusters == 50
+    assert config.descriptive_preference is DescriptivePreferenceVariant.SAMPLED_CLUSTERS
     path = tmp_path / "oracle.toml"
     path.write_text(settings.to_toml(config))
     again, _, _ = configs_from_args(["--config", str(path)])

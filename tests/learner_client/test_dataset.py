@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import datasets
@@ -31,6 +31,7 @@ from learner_client.agent.envs import RecordingEnv
 from learner_client.config import FeedbackSchedule, LearnerConfig
 from learner_client.dataset.export import ExportSummary, export_run
 from learner_client.dataset.imitation import trajectory_fields_of
+from learner_client.dataset.labels import label_tables
 from learner_client.dataset.segments import Replayer, Role, TrueSource, segment_id
 from learner_client.feedback.answer_labels import item_labels
 from learner_client.feedback.dispatcher import QueryDispatcher
@@ -42,7 +43,17 @@ from learner_client.segments import RecordedSegment, SegmentPool
 from oracle_server.config import OracleConfig
 from oracle_server.oracle import Oracle
 from oracle_server.teacher import TeacherConfig
-from protocol import AnswererStatus, FeedbackRecord, FeedbackType, Query, RatingQuery, RatingReply, Segment
+from protocol import (
+    AnswererStatus,
+    DescriptivePreference,
+    DescriptivePreferenceReply,
+    FeedbackRecord,
+    FeedbackType,
+    Query,
+    RatingQuery,
+    RatingReply,
+    Segment,
+)
 from protocol.kinds import asked_items
 from simulation.segments import discounted_return
 from simulation.simulators import make_simulator
@@ -208,6 +219,20 @@ def test_labels_round_trip(run: Run) -> None:
     np.testing.assert_array_equal(description["assignments"], first.assignments)
     np.testing.assert_array_equal(description["cluster_rewards"], first.rewards)
     np.testing.assert_array_equal(np.stack(description["cluster_mean_observations"]), first.mean_observations)
+
+
+def test_a_preference_between_sampled_clusters_names_them_in_its_table(run: Run) -> None:
+    assert read(run, "descriptive_preference")[["first_cluster", "second_cluster"]].isna().all().all()  # regions
+    (answered,) = [a for a in answers_of(run) if a.query.query_id == "descriptive_preference"]
+    assert isinstance(answered.reply, DescriptivePreferenceReply)
+    judged = next(j for j in answered.reply.preferences if j is not None)
+    clusters = int(judged.first.cluster_ids[-1]), int(judged.second.cluster_ids[0])
+    sampled = DescriptivePreference(judged.preference, judged.first, judged.second, *clusters)
+    reply = replace(answered.reply, preferences=(sampled, None, None))
+    table = label_tables([replace(answered, reply=reply)], obs_ndim=1)[FeedbackType.DESCRIPTIVE_PREFERENCE]
+    rows = table.to_pylist()
+    assert [(r["first_cluster"], r["second_cluster"]) for r in rows] == [clusters, (None, None), (None, None)]
+    assert rows[0]["first_cluster_ids"] == judged.first.cluster_ids.tolist()
 
 
 def test_segments_round_trip(run: Run) -> None:

@@ -194,6 +194,25 @@ def test_descriptive_preferences_weight_clusters_by_their_assignment_counts(
     assert float(two.weights @ second.rewards) == pytest.approx(second.reward)
 
 
+def test_a_preference_between_sampled_clusters_trains_on_those_two_clusters_alone(
+    segments: list[Segment], encoder: FeatureEncoder
+) -> None:
+    first = _description([0, 0, 0, 2, 2, 5], [0, 2, 5], [0.1, -0.2, 0.3])
+    second = _description([4, 7, 7, 7], [4, 7], [1.0, 2.0])
+    query = DescriptivePreferenceQuery("q-c", ENV, ((segments[0], segments[1]), (segments[2], segments[3])))
+    sampled = DescriptivePreference(Preference.FIRST, first, second, first_cluster=5, second_cluster=4)
+    regions = DescriptivePreference(Preference.FIRST, first, second)
+    items = labelled_items(query, DescriptivePreferenceReply("q-c", "a1", (sampled, regions)), encoder)
+    (one, two, p_first), (region_one, region_two, _) = items.pairwise
+    assert p_first == 1.0
+    assert np.array_equal(one.features, encoder.raw(first.mean_observations[2:3], first.mean_actions[2:3]))
+    assert np.array_equal(two.features, encoder.raw(second.mean_observations[0:1], second.mean_actions[0:1]))
+    assert (one.features[0, 0], two.features[0, 0]) == (5.0, 4.0)  # cluster i's mean observation is all i
+    assert np.array_equal(one.weights, [1.0]) and np.array_equal(two.weights, [1.0])
+    # a region reply beside it keeps every cluster of its region
+    assert region_one.features.shape == (3, OBS_DIM + ACT_DIM) and region_two.features.shape == (2, OBS_DIM + ACT_DIM)
+
+
 def test_discrete_highway_descriptions_encode_mean_actions_as_mixed_one_hots() -> None:
     encoder = FeatureEncoder((5, 5), 1, 5)
     start = SimState(Backend.HIGHWAY, 0, reset_seed=3, action_history=np.zeros(0, dtype=np.int64))

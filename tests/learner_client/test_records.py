@@ -313,6 +313,18 @@ def test_the_labels_of_every_type_are_columns(store: FeedbackStore) -> None:
     assert _labels(store.path) == sorted([*EXPECTED_LABELS, ("s", 0, "rating", 0, 4, None, None, None, None, None)])
 
 
+def test_a_preference_between_sampled_clusters_is_labelled_with_their_rewards(store: FeedbackStore) -> None:
+    first, second = _description(0.5), _description(2.0)  # cluster 0's reward 0.5 and 2.0; cluster 2's -1.0
+    query = DescriptivePreferenceQuery("g", ENV, pairs=((_segment(0), _segment(1)),))
+    judged = DescriptivePreference(Preference.FIRST, first, second, first_cluster=0, second_cluster=2)
+    store.add_query(query, item_count(query))
+    assert store.answered(DescriptivePreferenceReply("g", "o", preferences=(judged,)), latency_s=0.1)
+    assert _labels(store.path) == [("g", 0, "descriptive_preference", 0, None, "first", None, None, 0.5, -1.0)]
+    [answered] = store.answers()  # the reply's bytes (schema version 4) read back with the clusters named
+    assert isinstance(answered.reply, DescriptivePreferenceReply) and answered.reply.preferences[0] is not None
+    assert (answered.reply.preferences[0].first_cluster, answered.reply.preferences[0].second_cluster) == (0, 2)
+
+
 def test_a_database_in_the_old_layout_is_migrated_and_stays_readable(tmp_path: Path) -> None:
     path = tmp_path / "feedback.sqlite"
     with sqlite3.connect(path) as db:  # written as every run before labels were columns wrote it

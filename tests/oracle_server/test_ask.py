@@ -82,6 +82,10 @@ def test_each_answer_says_what_it_means() -> None:
     assert ex.explain(descriptive, p.DescriptivePreferenceReply("t", "o", preferences=(judged,))) == (
         "A vs B: the second is better (judged region rewards per step 0.20 vs 0.70)"
     )
+    sampled = p.DescriptivePreference(p.Preference.SECOND, description(5, 0.2), description(5, 0.7), 0, 0)
+    assert ex.explain(descriptive, p.DescriptivePreferenceReply("t", "o", preferences=(sampled,))) == (
+        "A vs B: the second is better (judged rewards per step of the sampled clusters 0 and 0: 0.20 vs 0.70)"
+    )
     error = p.ErrorReply("t", "o", p.ErrorCode.NO_EXPERT_AVAILABLE, "no experts")
     assert ex.explain(correction, error) == "error no_expert_available: no experts"
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import shutil
 from collections.abc import Iterator
@@ -12,7 +13,7 @@ import pytest
 from threadpoolctl import ThreadpoolController
 
 from oracle_server.ask import one_query_per_type
-from oracle_server.config import OracleConfig
+from oracle_server.config import DescriptivePreferenceVariant, OracleConfig
 from oracle_server.oracle import HANDLERS, Oracle
 from oracle_server.teacher import TeacherConfig
 from protocol import (
@@ -335,11 +336,46 @@ def test_a_descriptive_preference_follows_the_region_rewards(
     assert isinstance(reply, DescriptivePreferenceReply)
     for item in reply.preferences:
         assert item is not None
+        assert (item.first_cluster, item.second_cluster) == (None, None)  # the regions, by default
         difference = item.first.reward - item.second.reward
         if abs(difference) < 0.1 * scale:
             assert item.preference is Preference.EQUAL
         else:
             assert item.preference is (Preference.FIRST if difference > 0 else Preference.SECOND)
+    assert oracle.status()["descriptive_preference"] == "regions"
+
+
+def test_a_descriptive_preference_between_sampled_clusters_follows_the_two_named_clusters(
+    tiny_expert_dir: Path, tmp_path: Path, segments: list[Segment], demonstrations: tuple[Segment, ...]
+) -> None:
+    config = oracle_config(tmp_path, tiny_expert_dir)
+    sampled = Oracle.create(
+        dataclasses.replace(config, descriptive_preference=DescriptivePreferenceVariant.SAMPLED_CLUSTERS), "sampled"
+    )
+    try:
+        assert sampled.status()["descriptive_preference"] == "sampled-clusters"
+        pairs = tuple(zip(demonstrations[:5], segments[:5], strict=True))
+        sampled.world.clusters.flush()
+        model = sampled.world.clusters.model
+        reply = sampled.answer(DescriptivePreferenceQuery("descpref-sampled", TEST_ENV, pairs=pairs))
+        assert isinstance(reply, DescriptivePreferenceReply)
+        scale = float(model.mean_rewards().std())
+        named = []
+        for item in reply.preferences:
+            assert item is not None and item.first_cluster is not None and item.second_cluster is not None
+            assert item.first_cluster in item.first.cluster_ids and item.second_cluster in item.second.cluster_ids
+            named += [(item.first, item.first_cluster), (item.second, item.second_cluster)]
+            # beta 0: each named cluster's judged reward is its members' mean reward
+            first, second = model.mean_rewards()[[item.first_cluster, item.second_cluster]]
+            assert item.rewards == (pytest.approx(first), pytest.approx(second))
+            if abs(first - second) < 0.1 * scale:
+                assert item.preference is Preference.EQUAL
+            else:
+                assert item.preference is (Preference.FIRST if first > second else Preference.SECOND)
+        # drawn among each description's clusters, not always the same one of them
+        assert len({description.row(cluster) for description, cluster in named if len(description.cluster_ids) > 1}) > 1
+    finally:
+        sampled.close()
 
 
 # --- errors --------------------------------------------------------------------------------------

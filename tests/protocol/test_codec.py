@@ -51,7 +51,7 @@ def test_every_message_class_is_covered() -> None:
 def test_envelope_schema_and_kind(name: str, build: Any) -> None:
     message = build()
     wire = to_wire(message)
-    assert wire["schema"] == p.SCHEMA_VERSION == 3
+    assert wire["schema"] == p.schema_version_of(message) == (4 if name.endswith("sampled-clusters") else 3)
     assert type(wire["schema"]) is int
     assert wire["kind"] == name.split("/")[0]
     if isinstance(message, p.Query):  # type: ignore[arg-type]
@@ -246,7 +246,7 @@ def test_trailing_bytes_are_rejected() -> None:
     expect_decode_error(p.encode(p.RatingReply("q", "a", (1,))) + b"\x00", BAD, "not valid msgpack")
 
 
-@pytest.mark.parametrize("schema", [0, 1, 2, 4, -1, 99, "3", None, [3]])
+@pytest.mark.parametrize("schema", [0, 1, 2, 5, -1, 99, "3", None, [3]])
 def test_wrong_schema_version(schema: Any) -> None:
     wire = to_wire(Make.rating_query())
     if schema is None:
@@ -254,7 +254,7 @@ def test_wrong_schema_version(schema: Any) -> None:
     else:
         wire["schema"] = schema
     error = expect_decode_error(
-        pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH, "schema version", f"this side speaks {p.SCHEMA_VERSION}"
+        pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH, "schema version", "this side speaks 3 and 4"
     )
     assert error.query_id == "q-1"
 
@@ -262,16 +262,23 @@ def test_wrong_schema_version(schema: Any) -> None:
 def test_schema_is_checked_before_kind_and_fields() -> None:
     """A future version may add kinds and fields: the answer must still be a version mismatch."""
     error = expect_decode_error(
-        pack({"schema": 4, "kind": "ranking.query", "query_id": "q-9", "new": 1}), p.ErrorCode.SCHEMA_VERSION_MISMATCH
+        pack({"schema": 5, "kind": "ranking.query", "query_id": "q-9", "new": 1}), p.ErrorCode.SCHEMA_VERSION_MISMATCH
     )
     assert error.query_id == "q-9"
 
 
-@pytest.mark.parametrize("schema", [True, 3.0])
-def test_schema_must_be_the_integer_three(schema: Any) -> None:
+@pytest.mark.parametrize("schema", [True, 3.0, 4.0])
+def test_schema_must_be_the_integer_three_or_four(schema: Any) -> None:
     wire = to_wire(Make.rating_query())
     wire["schema"] = schema
     expect_decode_error(pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH)
+
+
+def test_a_version_3_message_is_read_as_version_4_too() -> None:
+    wire = to_wire(Make.rating_query())
+    assert wire["schema"] == 3
+    wire["schema"] = 4
+    assert_same(Make.rating_query(), p.decode(pack(wire)))
 
 
 @pytest.mark.parametrize("kind", ["rating.qwery", "ranking.query", "rating", "Rating.Query", "", 7])
@@ -562,7 +569,7 @@ def test_id_with_trailing_newline_is_rejected() -> None:
 
 def test_query_id_is_not_recovered_when_unreadable() -> None:
     wire = to_wire(Make.rating_query())
-    wire.update(schema=4, query_id="x" * 300)
+    wire.update(schema=5, query_id="x" * 300)
     assert expect_decode_error(pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH).query_id is None
     wire.update(query_id=17)
     assert expect_decode_error(pack(wire), p.ErrorCode.SCHEMA_VERSION_MISMATCH).query_id is None
@@ -605,6 +612,57 @@ def test_query_id_is_not_recovered_when_unreadable() -> None:
 )
 def test_bad_field_values(message: Any, path: tuple[Any, ...], value: Any, fragment: str) -> None:
     expect_decode_error(_tamper(message, path, value), BAD, fragment)
+
+
+def _preference_reply(*clusters: int) -> p.DescriptivePreferenceReply:
+    judged = p.DescriptivePreference(p.Preference.FIRST, Make.description(), Make.description(steps=4), *clusters)
+    return p.DescriptivePreferenceReply("q-8", "a1", (judged,))
+
+
+def test_judged_clusters_travel_only_when_named() -> None:
+    regions, sampled = to_wire(_preference_reply()), to_wire(_preference_reply(3, 0))
+    assert regions["schema"] == 3 and set(regions["preferences"][0]) == {"preference", "first", "second"}
+    named = sampled["preferences"][0]
+    assert sampled["schema"] == 4 and (named["first_cluster"], named["second_cluster"]) == (3, 0)
+    decoded = p.decode(p.encode(_preference_reply(3, 0)))
+    assert isinstance(decoded, p.DescriptivePreferenceReply) and decoded.preferences[0] is not None
+    assert (decoded.preferences[0].first_cluster, decoded.preferences[0].second_cluster) == (3, 0)
+
+
+@pytest.mark.parametrize(
+    ("first", "second", "fragment"),
+    [
+        (3, None, "preference: first_cluster and second_cluster are integers, never nil"),
+        (1, 0, "preference.first_cluster: cluster 1 is not among the first description's cluster_ids"),
+        (0, 2**40, "preference.second_cluster: cluster 1099511627776 is not among the second description's"),
+        (-3, 0, "preference.first_cluster: -3 must be at least 0"),
+        (True, 0, "preference.first_cluster: expected an integer, got bool"),
+        (0, 3.0, "preference.second_cluster: expected an integer, got float"),
+        ("3", 0, "preference.first_cluster: expected an integer, got str"),
+        (3, "absent", "first_cluster and second_cluster name the judged cluster of each side: both or neither"),
+    ],
+)
+def test_bad_judged_clusters_are_bad_requests(first: Any, second: Any, fragment: str) -> None:
+    wire = to_wire(_preference_reply(3, 0))
+    item = wire["preferences"][0]
+    item["first_cluster"] = first
+    if second == "absent":
+        del item["second_cluster"]
+    else:
+        item["second_cluster"] = second
+    expect_decode_error(pack(wire), BAD, fragment)
+
+
+def test_judged_clusters_need_schema_version_4() -> None:
+    wire = to_wire(_preference_reply(3, 0))
+    wire["schema"] = 3  # to version 3 they are unknown fields
+    error = expect_decode_error(pack(wire), BAD, "schema: version 3 has no first_cluster and second_cluster")
+    assert error.query_id == "q-8"
+    query = p.DescriptivePreferenceQuery("q-8", "e", ((Make.segment(), Make.segment(seed=1)),))
+    record = to_wire(p.FeedbackRecord("e", query, _preference_reply(3, 0), 1.0, 0.5))
+    assert record["schema"] == 4
+    record["schema"] = 3
+    expect_decode_error(pack(record), BAD, "send this message as version 4")
 
 
 def test_pairs_must_be_two_segments() -> None:

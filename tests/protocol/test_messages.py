@@ -260,6 +260,53 @@ def test_description_refuses() -> None:
         p.Description.from_clusters(np.zeros(2, np.int64), [cluster])  # type: ignore[arg-type]
 
 
+def test_a_description_finds_the_row_of_a_cluster_id() -> None:
+    description = Make.description()  # clusters 0 and 3
+    assert (description.row(0), description.row(3)) == (0, 1)
+    for absent in (1, 4, -1):
+        with pytest.raises(KeyError):
+            description.row(absent)
+
+
+def test_a_descriptive_preference_compares_regions_or_its_named_clusters() -> None:
+    first, second = Make.description(steps=3), Make.description(steps=4)  # cluster rewards 0.1 (id 0), 0.4 (id 3)
+    regions = p.DescriptivePreference(p.Preference.SECOND, first, second)
+    assert not regions.sampled and regions.rewards == (first.reward, second.reward)
+    sampled = p.DescriptivePreference(p.Preference.FIRST, first, second, first_cluster=np.int64(3), second_cluster=0)
+    assert sampled.sampled and sampled.rewards == (pytest.approx(0.4), pytest.approx(0.1))
+    assert type(sampled.first_cluster) is int
+
+
+@pytest.mark.parametrize(
+    ("clusters", "fragment"),
+    [
+        ((3, None), "first_cluster and second_cluster name the judged cluster of each side: both or neither"),
+        ((None, 0), "both or neither"),
+        ((1, 0), "preference.first_cluster: cluster 1 is not among the first description's cluster_ids"),
+        ((0, 7), "preference.second_cluster: cluster 7 is not among the second description's cluster_ids"),
+        ((-1, 0), "preference.first_cluster: -1 must be at least 0"),
+        ((True, 0), "preference.first_cluster: expected an integer, got bool"),
+        ((0, 3.0), "preference.second_cluster: expected an integer, got float"),
+        (("0", 3), "preference.first_cluster: expected an integer, got str"),
+    ],
+)
+def test_a_descriptive_preference_refuses_clusters_it_does_not_describe(clusters: Any, fragment: str) -> None:
+    with _refused(fragment):
+        p.DescriptivePreference(p.Preference.FIRST, Make.description(), Make.description(), *clusters)
+
+
+def test_only_a_reply_naming_judged_clusters_needs_schema_version_4() -> None:
+    first, second = Make.description(), Make.description()
+    regions = p.DescriptivePreferenceReply("q", "a", (p.DescriptivePreference(p.Preference.EQUAL, first, second), None))
+    sampled = p.DescriptivePreferenceReply("q", "a", (None, p.DescriptivePreference(p.Preference.EQUAL, first, second,
+                                                                                    3, 3)))  # fmt: skip
+    query = p.DescriptivePreferenceQuery("q", "e", ((Make.segment(), Make.segment(seed=1)),))
+    assert (p.schema_version_of(regions), p.schema_version_of(sampled)) == (3, 4)
+    assert p.schema_version_of(query) == p.schema_version_of(Make.rating_query()) == 3
+    assert p.schema_version_of(p.FeedbackRecord("e", query, sampled, 1.0, 0.5)) == 4
+    assert p.SCHEMA_VERSIONS == (3, p.SCHEMA_VERSION) == (3, 4)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "fragment"),
     [

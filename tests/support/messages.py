@@ -165,6 +165,20 @@ def _messages() -> list[tuple[str, Callable[[], Any]]]:
                 ),
             ),
         ),
+        (
+            "descriptive_preference.reply/sampled-clusters",
+            lambda: p.DescriptivePreferenceReply(
+                "q-8",
+                "a1",
+                (
+                    p.DescriptivePreference(
+                        p.Preference.FIRST, m.description(), m.description(steps=5), first_cluster=3, second_cluster=0
+                    ),
+                    None,
+                    p.DescriptivePreference(p.Preference.EQUAL, m.description(), m.description()),
+                ),
+            ),
+        ),
         *[
             (f"error/{code.value}", lambda code=code: p.ErrorReply("q-1", "a1", code, f"because {code.value}"))
             for code in p.ErrorCode
@@ -188,6 +202,20 @@ def _messages() -> list[tuple[str, Callable[[], Any]]]:
                 p.CorrectionReply("q-6", "a1", (p.Correction(None),)),
                 answered_at=1.5,
                 latency_s=2.0,
+            ),
+        ),
+        (
+            "feedback.record/sampled-clusters",
+            lambda: p.FeedbackRecord(
+                "highway-v0",
+                p.DescriptivePreferenceQuery("q-8", "highway-v0", ((m.segment(**disc), m.segment(seed=4, **disc)),)),
+                p.DescriptivePreferenceReply(
+                    "q-8",
+                    "a1",
+                    (p.DescriptivePreference(p.Preference.SECOND, m.description(), m.description(), 0, 3),),
+                ),
+                answered_at=2.5,
+                latency_s=0.125,
             ),
         ),
         (
