@@ -177,6 +177,9 @@ class LearnerConfig:
     """How the joint reward combines the per-type models."""
     gate_by_validation: bool = field(default=True, metadata=option(negate="--no-gating"))
     """Weigh each type also by how well it explains the feedback it did not train on."""
+    gate_power: float = 1.0
+    """The validation gates are raised to this power in the joint reward (not in the type choice): higher gives
+    the best-validated types most of the say."""
     gate_on_own_items: bool = field(default=True, metadata=option(negate="--gate-on-others-only"))
     """Count a type's own held-out items in its gate (off: it is judged by the other types' feedback only)."""
     reward_shift: float = REWARD_SHIFT
@@ -223,6 +226,8 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         if self.log_interval < 1:
             raise ValueError(f"--log-interval is in environment steps, at least 1, got {self.log_interval}")
+        if self.gate_power < 0:
+            raise ValueError(f"--gate-power must be >= 0, got {self.gate_power}")
 
     def schedule_for(self) -> FeedbackSchedule:
         return FeedbackSchedule(self.budget, self.total_timesteps, self.initial_fraction, self.schedule)

@@ -22,6 +22,10 @@ CONFIGS: dict[str, list[str]] = {
     "mix_round_robin_gate_others": ["--types", "all", "--type-choice", "round_robin", "--gate-on-others-only"],
     # H6: the early phase, when no type's model ranks the agent yet: front-load the budget.
     "mix_decreasing": ["--types", "all", "--schedule", "decreasing"],
+    # H7: every failing early phase had one type validated far above the rest (demonstrations, ~0.8):
+    # give the best-validated types most of the say.
+    "mix_gate4": ["--types", "all", "--gate-power", "4"],
+    "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, the uncertainty type choice,
 disagreement segment choice, inverse-variance combination."""

@@ -61,14 +61,27 @@ class JointReward:
         combination: average the standardised types, or weight them by inverse uncertainty.
         shift: added before clipping at 0 (``REWARD_SHIFT``).
         gated: weigh each type also by its snapshot's validation gate (``validation.py``).
+        gate_power: the gates are raised to this power in the combination (not in the type
+            choice): 1 weighs a type by its gate; higher powers give the best-validated types
+            most of the say (``diagnosis.md``, H7).
+
+    Raises:
+        ValueError: a negative ``gate_power``.
     """
 
     def __init__(
-        self, combination: Combination | str = Combination.MEAN, shift: float = REWARD_SHIFT, gated: bool = True
+        self,
+        combination: Combination | str = Combination.MEAN,
+        shift: float = REWARD_SHIFT,
+        gated: bool = True,
+        gate_power: float = 1.0,
     ) -> None:
+        if gate_power < 0:
+            raise ValueError(f"gate_power must be >= 0, got {gate_power}")
         self.combination = Combination(combination)
         self.shift = float(shift)
         self.gated = gated
+        self.gate_power = float(gate_power)
         self._snapshot: RewardSnapshot | None = None
         self._stats: RunningMeanStd | None = None
         self._lock = threading.Lock()
@@ -134,8 +147,9 @@ class JointReward:
     def scored(
         self, observations: np.ndarray, actions: np.ndarray, update: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """``standardised``'s two arrays and the gates ``(T,)`` to combine them with (None: ungated),
-        all of one snapshot (a publication may swap models between two calls)."""
+        """``standardised``'s two arrays and the type weights ``(T,)`` to combine them with (the gates
+        to ``gate_power``; None: ungated), all of one snapshot (a publication may swap models between
+        two calls)."""
         started = time.perf_counter()
         with self._lock:
             snapshot, stats = self._snapshot, self._stats
@@ -149,10 +163,12 @@ class JointReward:
         if update:
             stats.update(mean.T)
         scale = np.sqrt(stats.var + 1e-8)[:, None]
-        return (mean - stats.mean[:, None]) / scale, variance / scale**2, self.gates_of(snapshot)
+        gates = self.gates_of(snapshot)
+        weights = None if gates is None else gates**self.gate_power
+        return (mean - stats.mean[:, None]) / scale, variance / scale**2, weights
 
     def gates_of(self, snapshot: RewardSnapshot | None) -> np.ndarray | None:
-        """``snapshot``'s type gates ``(T,)`` as this joint reward applies them (None: ungated)."""
+        """``snapshot``'s type gates ``(T,)`` if this joint reward is gated (None: ungated)."""
         if not self.gated or snapshot is None or snapshot.gates is None:
             return None
         return np.asarray(snapshot.gates, np.float64)

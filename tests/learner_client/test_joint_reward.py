@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -253,3 +255,25 @@ def test_gates_weigh_the_mean_and_multiply_the_inverse_variances() -> None:
     expected = (weights * z[:, 0]).sum() / weights.sum()
     np.testing.assert_allclose(combine(z, variance, Combination.INVERSE_VARIANCE, gates), [expected], rtol=1e-6)
     np.testing.assert_allclose(combine(z, variance, Combination.MEAN, None), [2.5], rtol=1e-6)
+
+
+def test_gate_power_sharpens_the_combination_but_not_the_gates_the_chooser_sees() -> None:
+    snapshot = replace(_snapshot(), gates=(0.8, 0.4))
+    observations, actions = _pairs(64, seed=3)
+    scores = {}
+    for power in (1.0, 4.0):
+        joint = JointReward(Combination.MEAN, shift=0.0, gate_power=power)
+        joint.publish(snapshot, observations, actions)
+        z, variance, weights = joint.scored(observations, actions, update=False)
+        np.testing.assert_allclose(weights, np.array([0.8, 0.4]) ** power)
+        np.testing.assert_allclose(joint.gates_of(joint.snapshot), [0.8, 0.4])  # the type choice's view
+        scores[power] = joint(observations, actions, update=False)
+        np.testing.assert_allclose(scores[power], combine(z, variance, Combination.MEAN, weights), rtol=1e-6)
+    # weights 2:1 at power 1, 16:1 at power 4: the joint moves towards the first type's scores
+    first = joint.standardised(observations, actions, update=False)[0][0]
+    assert np.abs(scores[4.0] - first).mean() < np.abs(scores[1.0] - first).mean()
+
+
+def test_a_negative_gate_power_is_refused() -> None:
+    with pytest.raises(ValueError, match="gate_power"):
+        JointReward(gate_power=-1.0)
