@@ -157,8 +157,9 @@ class LearnerConfig:
     """Feedback items over the run."""
     initial_fraction: float = 0.1
     """Share of the budget asked at the start, before the first policy update."""
-    schedule: ScheduleKind = ScheduleKind.UNIFORM
-    """How the rest of the budget is spread over the run."""
+    schedule: ScheduleKind = ScheduleKind.DECREASING
+    """How the rest of the budget is spread over the run: decreasing asks more while the agent changes fastest and
+    no type's model ranks its behaviour yet (bench/results/learning/diagnosis.md, H6-H7)."""
     items_per_query: int = 8
     """Items (segments, pairs or start states) per query."""
     type_choice: TypeChoice = TypeChoice.UNCERTAINTY
@@ -177,9 +178,10 @@ class LearnerConfig:
     """How the joint reward combines the per-type models."""
     gate_by_validation: bool = field(default=True, metadata=option(negate="--no-gating"))
     """Weigh each type also by how well it explains the feedback it did not train on."""
-    gate_power: float = 1.0
+    gate_power: float = 4.0
     """The validation gates are raised to this power in the joint reward (not in the type choice): higher gives
-    the best-validated types most of the say."""
+    the best-validated types most of the say (1: in proportion; on HalfCheetah-v5 the weak types then drowned the
+    best one for the first 150k steps, diagnosis.md H7)."""
     gate_on_own_items: bool = field(default=True, metadata=option(negate="--gate-on-others-only"))
     """Count a type's own held-out items in its gate (off: it is judged by the other types' feedback only)."""
     reward_shift: float = REWARD_SHIFT

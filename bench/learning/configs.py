@@ -8,27 +8,45 @@ from __future__ import annotations
 
 from protocol import FeedbackType
 
+BEFORE_H7 = ["--gate-power", "1", "--schedule", "uniform"]
+"""The learner's defaults until H7 (``diagnosis.md``): the diagnosis configs below ran with them,
+and pin them so that their commands still reproduce what they measured."""
+
 CONFIGS: dict[str, list[str]] = {
     "true": ["--reward", "true"],
     **{t.value: ["--types", t.value] for t in FeedbackType},
+    # The learner's defaults: uncertainty type choice, inverse variance, gates to the power 4, a
+    # front-loaded schedule.
     "mix": ["--types", "all"],
     "mix_mean": ["--types", "all", "--combination", "mean"],
-    "mix_round_robin": ["--types", "all", "--type-choice", "round_robin"],
-    "mix_no_descriptive_preference": ["--types", ",".join(t for t in FeedbackType if t != "descriptive_preference")],
+    # The diagnosis (H0-H7), each on the defaults of its time.
+    "mix_before_h7": ["--types", "all", *BEFORE_H7],
+    "mix_round_robin": ["--types", "all", "--type-choice", "round_robin", *BEFORE_H7],
+    "mix_no_descriptive_preference": [
+        "--types",
+        ",".join(t for t in FeedbackType if t != "descriptive_preference"),
+        *BEFORE_H7,
+    ],
     # The 500k mix collapsed once the chooser turned to corrections of a good agent (diagnosis.md).
-    "mix_no_correction": ["--types", ",".join(t for t in FeedbackType if t != "correction")],
+    "mix_no_correction": ["--types", ",".join(t for t in FeedbackType if t != "correction"), *BEFORE_H7],
     # H3/H4: demonstrations and corrections passed their own items while ranking the agent backwards.
-    "mix_gate_others": ["--types", "all", "--gate-on-others-only"],
-    "mix_round_robin_gate_others": ["--types", "all", "--type-choice", "round_robin", "--gate-on-others-only"],
+    "mix_gate_others": ["--types", "all", "--gate-on-others-only", *BEFORE_H7],
+    "mix_round_robin_gate_others": [
+        "--types",
+        "all",
+        "--type-choice",
+        "round_robin",
+        "--gate-on-others-only",
+        *BEFORE_H7,
+    ],
     # H6: the early phase, when no type's model ranks the agent yet: front-load the budget.
-    "mix_decreasing": ["--types", "all", "--schedule", "decreasing"],
+    "mix_decreasing": ["--types", "all", "--gate-power", "1", "--schedule", "decreasing"],
     # H7: every failing early phase had one type validated far above the rest (demonstrations, ~0.8):
-    # give the best-validated types most of the say.
-    "mix_gate4": ["--types", "all", "--gate-power", "4"],
+    # give the best-validated types most of the say. With the front-loaded schedule: today's default.
+    "mix_gate4": ["--types", "all", "--gate-power", "4", "--schedule", "uniform"],
     "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing"],
 }
-"""Defaults everywhere else: PPO with the environment's expert recipe, the uncertainty type choice,
-disagreement segment choice, inverse-variance combination."""
+"""Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 
 PEER = "peer"
 """imitation's PreferenceComparisons (``peer.py``): comparisons only, the learner's budget and PPO."""

@@ -40,10 +40,16 @@ def test_a_torn_last_line_is_ignored_and_never_glued_onto(tmp_path: Path) -> Non
     assert results.read_text().splitlines()[-1] == json.dumps({"key": "c"})
 
 
+GRID_STEPS = 16_384
+"""Long enough that the learned cell (~1,800 steps/s here) cannot finish between its first
+checkpoint and the SIGTERM that interrupts it (at 4,096 it once did, on a loaded machine)."""
+
+
 def _grid(tmp_path: Path) -> list[str]:
     return [
         sys.executable, "-m", "bench.learning.grid", "--envs", "Swimmer-v5", "--configs", "true,comparison",
-        "--seeds", "0", "--timesteps", "4096", "--budget", "24", "--episodes", "1", "--checkpoint-every", "512",
+        "--seeds", "0", "--timesteps", str(GRID_STEPS), "--budget", "24", "--episodes", "1",
+        "--checkpoint-every", "512",
         "--runs-dir", str(tmp_path / "runs"), "--results", str(tmp_path / "cells.jsonl"),
         "--oracle-args", SMALL_ORACLE,
     ]  # fmt: skip
@@ -93,7 +99,7 @@ def test_an_interrupted_grid_resumes_its_cell_and_records_every_cell_once(tmp_pa
     assert [r["key"] for r in records] == ["Swimmer-v5/true/seed0", "Swimmer-v5/comparison/seed0"]
     learned = records[1]
     assert learned["resumed"] and learned["attempts"] == 2
-    assert learned["timesteps"] >= 4096 and learned["asked_items"] > 0
+    assert learned["timesteps"] >= GRID_STEPS and learned["asked_items"] > 0
     assert len(learned["eval_returns"]) == 1 and learned["eval_deterministic"]
     assert "resuming" in (learned_dir / "learner.log").read_text()
     assert _processes_under(tmp_path) == []
