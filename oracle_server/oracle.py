@@ -218,7 +218,7 @@ class Oracle:
         clusters: list[int | None] = [None] * len(descriptions)
         if self.config.descriptive_preference is DescriptivePreferenceVariant.SAMPLED_CLUSTERS:
             clusters = list(sample_clusters(descriptions, rng))
-        values = np.array([judged_reward(d, c) for d, c in zip(descriptions, clusters, strict=True)])
+        values = np.array([d.judged_reward(c) for d, c in zip(descriptions, clusters, strict=True)])
         # Values are already noisy (per cluster, in describe): no second perturbation here.
         preferences = self._prefer_pairs(values, values, scale, threshold, rng)
         sides = zip(descriptions[::2], descriptions[1::2], clusters[::2], clusters[1::2], strict=True)
@@ -351,11 +351,6 @@ def sample_clusters(descriptions: Sequence[Description], rng: np.random.Generato
     """One cluster id of each description, uniformly among its clusters: the paper samples clusters,
     not steps, so a cluster the segment passes once counts as much as one it stays in."""
     return tuple(int(d.cluster_ids[rng.integers(len(d.cluster_ids))]) for d in descriptions)
-
-
-def judged_reward(description: Description, cluster: int | None) -> float:
-    """The judged per-step reward of ``cluster`` of ``description``, or of its whole region (None)."""
-    return description.reward if cluster is None else float(description.rewards[description.row(cluster)])
 
 
 def simulated_steps(query: Query, n_experts: int) -> int:

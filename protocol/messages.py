@@ -421,6 +421,14 @@ class Description:
         rows = np.searchsorted(self.cluster_ids, self.assignments)
         return float(self.rewards[rows].mean())
 
+    def judged_reward(self, cluster_id: int | None = None) -> float:
+        """The judged per-step reward of cluster ``cluster_id``, or of the whole region (None).
+
+        Raises:
+            KeyError: the cluster is not described here.
+        """
+        return self.reward if cluster_id is None else float(self.rewards[self.row(cluster_id)])
+
     def row(self, cluster_id: int) -> int:
         """The row of cluster ``cluster_id`` in the columns.
 
@@ -506,12 +514,7 @@ class DescriptivePreference:
     def rewards(self) -> tuple[float, float]:
         """The two judged per-step rewards the preference compares: the named clusters', or the
         regions' (the mean over each segment's pairs of their cluster's reward)."""
-        if self.first_cluster is None or self.second_cluster is None:
-            return self.first.reward, self.second.reward
-        return (
-            float(self.first.rewards[self.first.row(self.first_cluster)]),
-            float(self.second.rewards[self.second.row(self.second_cluster)]),
-        )
+        return self.first.judged_reward(self.first_cluster), self.second.judged_reward(self.second_cluster)
 
 
 @dataclass(frozen=True)
