@@ -10,24 +10,74 @@ pins and the peer trains on the same v5 environments as every other cell:
 (The grid's ``peer`` config does this itself.) Settings, as the issue asks: the environment's PPO
 expert recipe (the learner's, with the same observation and reward normalisation), the same
 steps, the same number of comparisons as the learner's budget, fragments of 50 steps, imitation's
-synthetic gatherer on the true reward (noiseless), its defaults elsewhere (reward net
-``BasicRewardNet`` on (s, a) with input normalisation, 10 % of the comparisons at the start, a
-hyperbolic schedule, ``exploration_frac`` 0). It writes ``agent.zip``, ``normalization.npz``,
-``config.json`` and ``summary.json`` as ``learner-client`` does, so ``learner-client evaluate``
-and the report treat it like any cell. It cannot resume: imitation saves no state to continue
-from, so an interrupted peer cell starts over.
+synthetic gatherer on the true reward (its defaults: Bradley-Terry choices on undiscounted returns
+at temperature 1, so near-ties are coin flips and no pair is "equal"), its defaults elsewhere
+(reward net ``BasicRewardNet`` on (s, a) with input normalisation, 10 % of the comparisons at the
+start, a hyperbolic schedule, ``exploration_frac`` 0). It writes ``agent.zip``,
+``normalization.npz``, ``config.json``, ``summary.json`` and ``logs/progress.csv`` (its training
+curve on the true reward) as ``learner-client`` does, so ``learner-client evaluate`` and the report
+treat it like any cell. It cannot resume: imitation saves no state to continue from, so an
+interrupted peer cell starts over.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
 import time
+from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+
+LOG_EVERY = 2048
+"""Env steps between rows of the peer's ``progress.csv`` (the learner's default ``--log-interval``)."""
+
+
+class TrueReturnLog(VecEnvWrapper):
+    """Writes the training curve the learner's ``RunLog`` writes: every ``every`` env steps, a row
+    of ``logs/progress.csv`` with ``time/total_timesteps`` and ``rollout/ep_rew_mean`` (the mean true
+    return of the last 100 episodes, from the ``Monitor`` inside, as SB3 reports it). imitation's
+    ``AgentTrainer`` takes no callbacks, so the curve is taken where the agent steps."""
+
+    COLUMNS = ("time/total_timesteps", "rollout/ep_rew_mean")
+
+    def __init__(self, venv: VecEnv, path: Path, every: int = LOG_EVERY) -> None:
+        super().__init__(venv)
+        self.path, self.every = path, every
+        self.steps, self._last_row = 0, 0
+        self.returns: deque[float] = deque(maxlen=100)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", newline="") as f:
+            csv.writer(f).writerow(self.COLUMNS)
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self.steps += self.num_envs
+        self.returns.extend(float(info["episode"]["r"]) for info in infos if "episode" in info)
+        if self.steps - self._last_row >= self.every:
+            self.write_row()
+        return obs, rewards, dones, infos
+
+    def flush(self) -> None:
+        """The last row, at the end of training (unless one was just written)."""
+        if self.steps > self._last_row:
+            self.write_row()
+
+    def write_row(self) -> None:
+        self._last_row = self.steps
+        mean = f"{np.mean(self.returns):.4f}" if self.returns else ""
+        with self.path.open("a", newline="") as f:
+            csv.writer(f).writerow((self.steps, mean))
 
 
 def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir: Path) -> dict[str, object]:
@@ -53,7 +103,8 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
     trainer = pc.AgentTrainer(agent, reward_net, venv, rng=rng, exploration_frac=0.0)
     # as the learner: the policy sees normalised observations and rewards, the reward net raw ones
     normalised = VecNormalize(trainer.venv, norm_obs=True, norm_reward=True, gamma=recipe.gamma)
-    agent.set_env(normalised)
+    progress = TrueReturnLog(normalised, run_dir / "logs" / "progress.csv")
+    agent.set_env(progress)
     algorithm = pc.PreferenceComparisons(
         trainer,
         reward_net,
@@ -64,10 +115,10 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
         fragment_length=50,
         initial_comparison_frac=0.1,
     )
-    run_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     algorithm.train(total_timesteps=timesteps, total_comparisons=comparisons)
     wall_s = time.perf_counter() - started
+    progress.flush()
     agent.save(run_dir / "agent.zip")
     obs_rms = normalised.obs_rms
     np.savez(run_dir / "normalization.npz", mean=obs_rms.mean, var=obs_rms.var, count=obs_rms.count)

@@ -23,6 +23,11 @@ from learner_client.config import REWARD_SHIFT, Combination
 from learner_client.reward.model import FeatureEncoder, TypedRewardNet
 from protocol import FeedbackType
 
+FEW_ROWS = 4
+"""Batches up to this size (the agent's step: one row per env, 4 envs in the HalfCheetah and
+Walker2d recipes) are scored in numpy, larger ones in torch. From 8 rows numpy's OpenBLAS starts
+threads and one call takes 5-8 ms (``bench/scoring.py``)."""
+
 VARIANCE_FLOOR = 1e-3
 """Smallest standardised variance a type is weighted by: keeps one overconfident model from taking
 all the weight."""
@@ -49,9 +54,11 @@ class RewardSnapshot:
 
     def predict(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(B, *obs_shape)``, ``(B, ...)`` -> ``(len(trained), masks, B)`` rewards of the trained types."""
-        features = torch.from_numpy(self.encoder(observations, actions))
+        features = self.encoder(observations, actions)
+        if len(features) <= FEW_ROWS:
+            return self.net.predict_few(features)
         with torch.inference_mode():
-            return self.net.predict(features).numpy()
+            return self.net.predict(torch.from_numpy(features)).numpy()
 
 
 class JointReward:
@@ -159,9 +166,10 @@ class JointReward:
             empty = np.zeros((0, len(observations)))
             return empty, empty, None
         rewards = snapshot.predict(observations, actions)  # (T, M, B)
-        mean, variance = rewards.mean(axis=1), rewards.var(axis=1)
+        mean = rewards.mean(axis=1)
+        variance = np.square(rewards - mean[:, None]).mean(axis=1)  # np.var's own checks cost 4x on a step
         if update:
-            stats.update(mean.T)
+            fold(stats, mean.T)
         scale = np.sqrt(stats.var + 1e-8)[:, None]
         gates = self.gates_of(snapshot)
         weights = None if gates is None else gates**self.gate_power
@@ -182,6 +190,13 @@ class JointReward:
         if self.shift == 0.0 or not has_model:
             return joint
         return np.maximum(joint + self.shift, 0.0).astype(np.float32)
+
+
+def fold(stats: RunningMeanStd, batch: np.ndarray) -> None:
+    """``stats.update(batch)`` (``(B, T)``) with the batch's moments computed directly (the same
+    values; SB3's ``np.var`` call was a fifth of a step's scoring time)."""
+    mean = batch.mean(axis=0)
+    stats.update_from_moments(mean, np.square(batch - mean).mean(axis=0), len(batch))
 
 
 def combine(

@@ -125,6 +125,7 @@ class TypedRewardNet(nn.Module):
             for i in range(n_layers - 1):
                 self.register_buffer(f"mask{i}", torch.stack([m.masks()[i] for m in models]))  # (T, M, 1, width)
         self.n_layers = n_layers
+        self._numpy_layers: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(T, M, B, d)`` -> ``(T, M, B)``: row ``x[t, m]`` through type ``t``'s mask ``m``.
@@ -143,6 +144,29 @@ class TypedRewardNet(nn.Module):
     def predict(self, features: torch.Tensor) -> torch.Tensor:
         """Every type's and mask's reward of each row, ``(B, d)`` -> ``(T, M, B)``."""
         return self.forward(features.expand(self.n_types, self.n_masks, *features.shape))
+
+    def predict_few(self, features: np.ndarray) -> np.ndarray:
+        """``predict`` in numpy, for the few rows of the agent's per-step scoring: ``(B, d)`` float32
+        -> ``(T, M, B)``. The first layer runs once per type, not per mask (its input is the same
+        for every mask), and numpy's small matmuls cost less than torch's: about half, for one to four
+        rows of six types (``bench/scoring.py``). The weights are copied out at the first
+        call: a stacked net is built at a publication and never trained."""
+        if self._numpy_layers is None:
+            self._numpy_layers = [
+                (getattr(self, f"w{i}").numpy().copy(), getattr(self, f"b{i}").numpy().copy(),
+                 getattr(self, f"mask{i}").numpy().copy() if i < self.n_layers - 1 else None)
+                for i in range(self.n_layers)
+            ]  # fmt: skip
+        t, m, b = self.n_types, self.n_masks, len(features)
+        (w0, b0, mask0), *rest = self._numpy_layers
+        assert mask0 is not None  # every net has a hidden layer
+        h = np.maximum(np.matmul(features, w0) + b0, 0.0)  # (T, B, width): the same for every mask
+        h = (h[:, None] * mask0).reshape(t, m * b, -1)
+        for weight, bias, mask in rest:
+            h = np.matmul(h, weight) + bias
+            if mask is not None:
+                h = (np.maximum(h, 0.0).reshape(t, m, b, -1) * mask).reshape(t, m * b, -1)
+        return h.reshape(t, m, b)
 
 
 class FeatureEncoder:

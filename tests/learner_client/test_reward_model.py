@@ -154,6 +154,32 @@ def test_stacked_net_is_a_copy_that_later_training_does_not_move() -> None:
     assert not any(p.requires_grad for p in net.buffers())
 
 
+@pytest.mark.parametrize("rows", [1, 3, 4])
+def test_numpy_scoring_of_a_few_rows_equals_torchs_for_every_type_and_mask(rows: int) -> None:
+    net = TypedRewardNet(_models(3)).eval()
+    features = torch.randn(rows, 6, generator=torch.Generator().manual_seed(rows))
+    with torch.no_grad():
+        expected = net.predict(features).numpy()
+    few = net.predict_few(features.numpy())
+    assert few.shape == (3, 4, rows) and few.dtype == np.float32
+    np.testing.assert_allclose(few, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_snapshot_scores_a_step_and_a_large_batch_alike() -> None:
+    from learner_client.reward.joint import FEW_ROWS, RewardSnapshot
+    from protocol import FeedbackType
+
+    encoder = FeatureEncoder((4,), 2, None)
+    types = (FeedbackType.RATING, FeedbackType.COMPARISON)
+    snapshot = RewardSnapshot(1, TypedRewardNet(_models(2)).eval(), encoder, types)
+    rng = np.random.default_rng(0)
+    observations, actions = rng.standard_normal((3 * FEW_ROWS, 4)), rng.standard_normal((3 * FEW_ROWS, 2))
+    whole = snapshot.predict(observations, actions)  # torch
+    steps = [snapshot.predict(observations[i : i + FEW_ROWS], actions[i : i + FEW_ROWS])  # numpy
+             for i in range(0, len(observations), FEW_ROWS)]  # fmt: skip
+    np.testing.assert_allclose(np.concatenate(steps, axis=2), whole, rtol=1e-5, atol=1e-6)
+
+
 def test_stacked_net_needs_a_model() -> None:
     with pytest.raises(ValueError, match="at least one"):
         TypedRewardNet([])

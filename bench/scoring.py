@@ -1,0 +1,125 @@
+"""What the agent's per-step reward scoring costs, torch against numpy, by batch size.
+
+The learner scores every env step with the stacked reward models of every trained type
+(``RewardSnapshot.predict``): one row per env. This times the stacked net's torch ``predict`` and
+numpy ``predict_few`` on the same rows, alternating in rounds so that both see the same machine,
+and the whole per-step ``JointReward`` call as the agent makes it. Six types, four masks, 3 x 128
+(the defaults), HalfCheetah's 17 + 6 features.
+
+Run:  python -m bench.scoring   (writes bench/results/scoring.md)
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results" / "scoring.md"
+BATCHES = (1, 4, 8, 16, 64, 256)
+
+
+def per_call_ms(call: Callable[[], object], seconds: float) -> float:
+    """Mean milliseconds of ``call`` over about ``seconds`` of calls."""
+    call()
+    calls, started = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - started) < seconds:
+        call()
+        calls += 1
+    return elapsed / calls * 1e3
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import torch
+
+    from learner_client.config import Combination
+    from learner_client.reward import joint as joint_module
+    from learner_client.reward.joint import JointReward, RewardSnapshot
+    from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
+    from protocol import FeedbackType
+
+    p = argparse.ArgumentParser(prog="python -m bench.scoring", description=__doc__.splitlines()[0])
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--seconds", type=float, default=0.5, help="per measurement")
+    p.add_argument("--results", type=Path, default=RESULTS)
+    p.add_argument("--note", default="", help="what else ran on the machine, for the results file")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)  # as in the agent's process
+    obs_dim, act_dim = 17, 6
+    encoder = FeatureEncoder((obs_dim,), act_dim, None)
+    net = TypedRewardNet([MaskedMLP(encoder.dim, RewardNetConfig(seed=i)) for i in range(6)]).eval()
+    rng = np.random.default_rng(0)
+    features = {b: rng.standard_normal((b, encoder.dim)).astype(np.float32) for b in BATCHES}
+    for x in features.values():  # the two paths are one function
+        with torch.inference_mode():
+            expected = net.predict(torch.from_numpy(x)).numpy()
+        np.testing.assert_allclose(net.predict_few(x), expected, rtol=1e-4, atol=1e-5)
+
+    def torch_predict(x: np.ndarray) -> Callable[[], object]:
+        def call() -> object:
+            with torch.inference_mode():
+                return net.predict(torch.from_numpy(x)).numpy()
+
+        return call
+
+    def numpy_predict(x: np.ndarray) -> Callable[[], object]:
+        return lambda: net.predict_few(x)
+
+    joint = JointReward(Combination.INVERSE_VARIANCE, gate_power=4.0)
+    snapshot = RewardSnapshot(1, net, encoder, tuple(FeedbackType), gates=(0.9, 0.5, 0.3, 0.8, 0.7, 0.2))
+    joint.publish(snapshot, rng.standard_normal((256, obs_dim)), rng.standard_normal((256, act_dim)))
+    step_obs, step_act = rng.standard_normal((4, obs_dim)), rng.standard_normal((4, act_dim))  # the recipes' 4 envs
+
+    def joint_step(few_rows: int) -> Callable[[], object]:
+        def call() -> object:
+            joint_module.FEW_ROWS = few_rows  # 0: every batch through torch, as before numpy's path
+            try:
+                return joint(step_obs, step_act)
+            finally:
+                joint_module.FEW_ROWS = default_few_rows
+
+        return call
+
+    default_few_rows = joint_module.FEW_ROWS
+
+    times: dict[str, list[float]] = {}
+    for _ in range(args.rounds):
+        for b, x in features.items():
+            times.setdefault(f"torch/{b}", []).append(per_call_ms(torch_predict(x), args.seconds))
+            times.setdefault(f"numpy/{b}", []).append(per_call_ms(numpy_predict(x), args.seconds))
+        times.setdefault("joint/torch", []).append(per_call_ms(joint_step(0), args.seconds))
+        times.setdefault("joint/numpy", []).append(per_call_ms(joint_step(default_few_rows), args.seconds))
+    median = {k: statistics.median(v) for k, v in times.items()}
+    lines = [
+        "# Per-step reward scoring: torch against numpy",
+        "",
+        f"`python -m bench.scoring --rounds {args.rounds} --seconds {args.seconds}` (median over rounds, the two",
+        "paths alternating). Six types x four masks, 3 x 128, 23 features, one torch thread.",
+        "",
+        "| rows | torch `predict` ms | numpy `predict_few` ms | numpy / torch |",
+        "|---|---|---|---|",
+        *(
+            f"| {b} | {median[f'torch/{b}']:.3f} | {median[f'numpy/{b}']:.3f} | "
+            f"{median[f'numpy/{b}'] / median[f'torch/{b}']:.2f} |"
+            for b in BATCHES
+        ),
+        "",
+        "The whole per-step `JointReward` call of the agent (4 envs, inverse-variance, gated): "
+        f"{median['joint/torch']:.3f} ms through torch, {median['joint/numpy']:.3f} ms now "
+        f"({median['joint/numpy'] / median['joint/torch']:.2f}x).",
+        *(["", args.note] if args.note else []),
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    args.results.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
