@@ -64,6 +64,10 @@ class GridSettings:
     """Further ``learner-client`` options of every cell."""
     oracle_args: tuple[str, ...] = ()
     """Further ``oracle-server`` options (e.g. ``--beta 0.1``)."""
+    sitting: str = ""
+    """Which invocation of the driver ran the cell (its start time and pid): the cells of one sitting
+    shared the machine's conditions, side by side or one after the other, so the report compares
+    their speeds only within a sitting."""
 
 
 def finished_keys(results: Path) -> set[str]:
@@ -269,6 +273,7 @@ def _record(cell: Cell, settings: GridSettings, run_dir: Path, resumed: bool) ->
         "attempts": len(attempts),
         "resumed": resumed or len(attempts) > 1,
         "parallel": settings.parallel,
+        "sitting": settings.sitting,
         "feedback": summary["feedback"],
         "asked_items": summary["asked_items"],
         "reward_correlation": summary["reward_correlation"],
@@ -353,6 +358,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         timesteps=args.timesteps, budget=args.budget, runs_dir=args.runs_dir, results=args.results,
         parallel=max(1, args.parallel), evaluation_episodes=args.episodes, checkpoint_every=args.checkpoint_every,
         extra_args=tuple(args.learner_args.split()), oracle_args=tuple(args.oracle_args.split()),
+        sitting=f"{time.strftime('%Y-%m-%dT%H:%M:%S%z')}/{os.getpid()}",
     )  # fmt: skip
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)

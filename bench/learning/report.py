@@ -3,7 +3,8 @@
 Reads the results file the driver appends to and writes, beside it, ``<stem>.md`` (per environment
 and config: the interquartile mean over seeds of the final policy's deterministic true return, with
 a 95 % stratified-bootstrap interval from ``rliable``; the ratio to the true-reward config; steps/s
-against the true-reward cells of the same sitting; the items asked per type) and ``<stem>.png``
+against the true-reward cells of the same sitting; the items asked per type; the issue's targets,
+each met or missed; the single types ranked) and ``<stem>.png``
 (a panel per environment, a training curve per config with its band over seeds, and the shipped
 experts' and random actions' returns as reference lines).
 
@@ -17,12 +18,21 @@ import json
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 BOOTSTRAP_REPS = 5000
+SINGLE_TYPES = ("rating", "comparison", "demonstration", "correction", "description", "descriptive_preference")
+FULL_SEEDS = 3
+"""Seeds per config the issue's grid asks for: a target judged on fewer is marked "so far"."""
+SPEED_TARGET = 0.8
+PAPER_RANKING = (
+    "the paper (Fig. 3: offline data of 10,000 items per type, five seeds): descriptive feedback and descriptive "
+    "preferences generally best, demonstrations best in Swimmer-v5"
+)
 SHORT = {"rating": "rat", "comparison": "cmp", "demonstration": "demo", "correction": "corr", "description": "desc",
          "descriptive_preference": "dpref"}  # fmt: skip
 
@@ -62,6 +72,36 @@ def reference_returns(env_id: str) -> dict[str, float]:
     return {"expert": float(np.mean(kept)), "random": float(evaluation["random"]["mean"])}
 
 
+def _interval(record: dict[str, Any]) -> tuple[float, float] | None:
+    """When the cell trained, in seconds since the epoch (its evaluation, after, is not counted)."""
+    if "finished_at" not in record:
+        return None
+    end = datetime.strptime(record["finished_at"], "%Y-%m-%dT%H:%M:%S%z").timestamp()
+    return end - float(record["wall_s"]), end
+
+
+def same_sitting(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two cells ran under the same conditions: recorded as one sitting of the driver, or
+    side by side (their training overlapped for at least half of the shorter one)."""
+    if a.get("sitting") and a.get("sitting") == b.get("sitting"):
+        return True
+    ia, ib = _interval(a), _interval(b)
+    if ia is None or ib is None:
+        return False
+    overlap = min(ia[1], ib[1]) - max(ia[0], ib[0])
+    return overlap >= 0.5 * min(ia[1] - ia[0], ib[1] - ib[0])
+
+
+def speed_ratios(record: dict[str, Any], records: Sequence[dict[str, Any]]) -> list[float]:
+    """``record``'s env steps/s over each true-reward cell of its environment in the same sitting."""
+    return [
+        record["steps_per_s"] / other["steps_per_s"]
+        for other in records
+        if other is not record and other["env"] == record["env"] and other["config"] == "true"
+        and other["steps_per_s"] > 0 and same_sitting(record, other)
+    ]  # fmt: skip
+
+
 def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
     """Per environment and config: IQM and interval of the final returns, and the cells' means."""
     cells: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
@@ -82,6 +122,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, An
             "segment_corr": _mean_of(group, "segment"),
             "step_corr": _mean_of(group, "step"),
             "items": _items_per_type(group),
+            # per cell with a same-sitting true-reward cell: its mean ratio to them
+            "speed_ratios": [float(np.mean(x)) for r in group if (x := speed_ratios(r, records))],
         }
     return table
 
@@ -105,8 +147,9 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
     lines.append(
         "Final policy: deterministic true return over 10 episodes (`learner-client evaluate`); IQM over seeds "
         f"with a 95 % stratified-bootstrap interval (rliable, {BOOTSTRAP_REPS} reps). Steps/s: the agent's env "
-        "steps per second, relative to the true-reward cells of the same grid. Items: training items per type "
-        "(a description gives one per cluster it covers)."
+        "steps per second; in brackets, over the true-reward cell of the same sitting (side by side, or one "
+        "after the other in one run of the driver), the mean over the cells that had one and how many did. "
+        "Items: training items per type (a description gives one per cluster it covers)."
     )
     for env, configs in table.items():
         refs = reference_returns(env)
@@ -120,8 +163,8 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         for config, row in configs.items():
             ratio = f"{row['iqm'] / true['iqm']:.2f}" if true and true["iqm"] > 0 else "-"
             speed = f"{row['steps_per_s']:.0f}"
-            if true and config != "true":
-                speed += f" ({row['steps_per_s'] / true['steps_per_s']:.2f})"
+            if row["speed_ratios"] and config != "true":
+                speed += f" ({np.mean(row['speed_ratios']):.2f}, {len(row['speed_ratios'])} of {len(row['seeds'])})"
             corr = f"{row['segment_corr']:.2f}" if row["segment_corr"] is not None else "-"
             items = ", ".join(f"{SHORT.get(k, k)} {v:.0f}" for k, v in row["items"].items() if v) or "-"
             low, high = row["ci"]
@@ -129,7 +172,63 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
                 f"| {config} | {len(row['seeds'])} | {row['timesteps']:,} | {row['iqm']:.0f} [{low:.0f}, {high:.0f}] "
                 f"| {ratio} | {speed} | {corr} | {items} |"
             )
+        ranked = sorted((c for c in configs if c in SINGLE_TYPES), key=lambda c: -configs[c]["iqm"])
+        if ranked:
+            lines += ["", "Single types ranked by IQM: " + " > ".join(ranked) + f"; {PAPER_RANKING}."]
+    lines += ["", "## Targets", "", *(f"- {line}" for line in targets(table))]
     return "\n".join(lines) + "\n"
+
+
+def _so_far(rows: Sequence[dict[str, Any]], complete: bool = True) -> str:
+    """The note " (so far)", unless every row has the grid's seeds and the set of configs is ``complete``."""
+    return "" if complete and all(len(r["seeds"]) >= FULL_SEEDS for r in rows) else " (so far)"
+
+
+def _verdict(met: bool) -> str:
+    return "**met**" if met else "**missed**"
+
+
+def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    """The issue's targets at the grid's horizon, each met or missed on the cells recorded, "so far"
+    where seeds or configs are still missing (the 300k check has a file of its own)."""
+    lines, near_true = [], []
+    for env, configs in table.items():
+        true = configs.get("true")
+        if true is None or true["iqm"] <= 0:
+            lines.append(f"{env}: no true-reward cell, no ratios.")
+            continue
+        singles = {c: configs[c] for c in SINGLE_TYPES if c in configs}
+        mix = configs.get("mix")
+        if singles:
+            best = max(singles, key=lambda c: singles[c]["iqm"])
+            ratio = singles[best]["iqm"] / true["iqm"]
+            note = _so_far([true, *singles.values()], complete=len(singles) == len(SINGLE_TYPES))
+            lines.append(f"{env}: best single type ({best}) >= 0.8x the true reward's IQM: {_verdict(ratio >= 0.8)}, "
+                         f"{ratio:.2f}x{note}.")  # fmt: skip
+            if mix is not None:
+                low, high = singles[best]["ci"]
+                bar = singles[best]["iqm"] - (high - low) / 2
+                note = _so_far([mix, *singles.values()], complete=len(singles) == len(SINGLE_TYPES))
+                lines.append(f"{env}: mix >= best single minus its CI half-width ({bar:.0f}): "
+                             f"{_verdict(mix['iqm'] >= bar)}, {mix['iqm']:.0f}{note}.")  # fmt: skip
+        if mix is not None:
+            near_true.append((env, mix["iqm"] / true["iqm"], _so_far([true, mix])))
+        if "comparison" in configs and "peer" in configs:
+            ours, peer = configs["comparison"], configs["peer"]
+            lines.append(f"{env}: comparison-only >= the peer: {_verdict(ours['iqm'] >= peer['iqm'])}, "
+                         f"{ours['iqm']:.0f} against {peer['iqm']:.0f}{_so_far([ours, peer])}.")  # fmt: skip
+    if near_true:
+        env, ratio, note = max(near_true, key=lambda x: x[1])
+        lines.append(f"mix >= 0.9x the true reward in at least one environment: {_verdict(ratio >= 0.9)}, "
+                     f"{ratio:.2f}x in {env}{note}.")  # fmt: skip
+    paired = [(env, config, ratio) for env, configs in table.items() for config, row in configs.items()
+              if config != "true" for ratio in row["speed_ratios"]]  # fmt: skip
+    if paired:
+        env, config, worst = min(paired, key=lambda x: x[2])
+        lines.append(f"learner steps/s >= {SPEED_TARGET}x plain PPO in every learned cell (of {len(paired)} with a "
+                     f"true-reward cell in the same sitting): {_verdict(worst >= SPEED_TARGET)}, the slowest "
+                     f"{worst:.2f}x ({env} {config}).")  # fmt: skip
+    return lines
 
 
 def plot(records: list[dict[str, Any]], out: Path) -> None:

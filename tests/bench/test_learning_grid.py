@@ -128,14 +128,43 @@ def test_the_report_gives_iqm_intervals_ratios_and_a_figure(tmp_path: Path) -> N
         return {"key": f"HalfCheetah-v5/{config}/seed{seed}", "env": "HalfCheetah-v5", "config": config, "seed": seed,
                 "eval_return_mean": value, "steps_per_s": 100.0 if config == "true" else 80.0, "timesteps": 2000,
                 "resumed": False, "reward_correlation": {"segment": 0.5}, "feedback": {"comparison": 10},
-                "curve": curve}  # fmt: skip
+                "curve": curve, "sitting": f"sitting-{seed}"}  # fmt: skip
 
     results = tmp_path / "cells.jsonl"
     rows = [record("true", s, v) for s, v in enumerate((100.0, 200.0, 300.0))]
     rows += [record("mix", s, v) for s, v in enumerate((50.0, 100.0, 150.0))]
+    rows[-1]["sitting"] = "alone"  # no true-reward cell to compare its speed with
     results.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"torn')
     assert report([str(results)]) == 0
     table = results.with_suffix(".md").read_text()
-    assert "| mix | 3 | 2,000 | 100 [" in table and "| 0.50 | 80 (0.80) | 0.50 | cmp 10 |" in table
+    assert "| mix | 3 | 2,000 | 100 [" in table and "| 0.50 | 80 (0.80, 2 of 3) | 0.50 | cmp 10 |" in table
+    assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.50x in HalfCheetah-v5." in table
+    assert "(of 2 with a true-reward cell in the same sitting): **met**, the slowest 0.80x" in table
     assert results.with_suffix(".png").stat().st_size > 10_000
     assert report([str(tmp_path / "missing.jsonl")]) == 2
+
+
+def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> None:
+    from bench.learning.report import same_sitting, targets
+
+    def cell(end: str, wall_s: float, sitting: str = "") -> dict[str, object]:
+        return {"finished_at": end, "wall_s": wall_s, "sitting": sitting}
+
+    # side by side: the two trainings overlapped; one after the other: recorded as one sitting
+    assert same_sitting(cell("2026-12-17T10:00:00+0000", 1000), cell("2026-12-17T10:01:00+0000", 1100))
+    assert not same_sitting(cell("2026-12-17T10:00:00+0000", 1000), cell("2026-12-17T11:00:00+0000", 1000))
+    assert same_sitting(cell("2026-12-17T10:00:00+0000", 10, "a"), cell("2026-12-17T11:00:00+0000", 10, "a"))
+
+    def row(iqm: float, seeds: int, ci: tuple[float, float] = (0.0, 0.0)) -> dict[str, object]:
+        return {"iqm": iqm, "seeds": list(range(seeds)), "ci": ci, "speed_ratios": []}
+
+    table = {"HalfCheetah-v5": {"true": row(1000, 3), "comparison": row(850, 3, (700, 1000)), "peer": row(900, 3),
+                                "mix": row(800, 3)}}  # fmt: skip
+    lines = targets(table)  # type: ignore[arg-type]
+    # "so far": five of the six single types have no cells yet
+    assert (
+        "HalfCheetah-v5: best single type (comparison) >= 0.8x the true reward's IQM: **met**, 0.85x (so far)." in lines
+    )
+    assert "HalfCheetah-v5: mix >= best single minus its CI half-width (700): **met**, 800 (so far)." in lines
+    assert "HalfCheetah-v5: comparison-only >= the peer: **missed**, 850 against 900." in lines
+    assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in lines
