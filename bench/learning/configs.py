@@ -1,7 +1,8 @@
 """The reward configurations of the learning grid, as ``learner-client`` options.
 
 A config name may carry ``+modifiers``: ``mix+shift0`` is the mix without the survival shift, so a
-reader sees what the learned reward does on its own in environments that end on failure.
+reader sees what the learned reward does on its own in environments that end on failure. A modifier
+may instead change the cell's oracle: ``comparison+noties`` asks an oracle that never says "equal".
 """
 
 from __future__ import annotations
@@ -54,6 +55,15 @@ PEER = "peer"
 MODIFIERS: dict[str, list[str]] = {
     "shift0": ["--reward-shift", "0"],
 }
+"""Modifiers of the learner's options."""
+
+ORACLE_MODIFIERS: dict[str, list[str]] = {
+    # The paper's comparisons are "equal" for pairs closer than 10 % of the return std; imitation's
+    # synthetic teacher (the peer's) never says so. Without ties, the comparison-vs-peer gap is the
+    # learners' alone (diagnosis.md, H8).
+    "noties": ["--equal-fraction", "0"],
+}
+"""Modifiers of the cell's ``oracle-server`` options (a diagnosis: the answers are no longer the paper's)."""
 
 
 def config_args(name: str) -> list[str]:
@@ -65,10 +75,17 @@ def config_args(name: str) -> list[str]:
         return []
     if base not in CONFIGS:
         raise KeyError(f"unknown config {base!r}; known: {', '.join([*CONFIGS, PEER])}")
-    unknown = [m for m in modifiers if m not in MODIFIERS]
+    unknown = [m for m in modifiers if m not in MODIFIERS and m not in ORACLE_MODIFIERS]
     if unknown:
-        raise KeyError(f"unknown modifier {unknown[0]!r} in {name!r}; known: {', '.join(MODIFIERS)}")
-    return [*CONFIGS[base], *(arg for m in modifiers for arg in MODIFIERS[m])]
+        known = ", ".join([*MODIFIERS, *ORACLE_MODIFIERS])
+        raise KeyError(f"unknown modifier {unknown[0]!r} in {name!r}; known: {known}")
+    return [*CONFIGS[base], *(arg for m in modifiers for arg in MODIFIERS.get(m, []))]
+
+
+def oracle_args(name: str) -> list[str]:
+    """The ``oracle-server`` options ``name``'s modifiers add (``KeyError`` as ``config_args``)."""
+    config_args(name)
+    return [arg for m in name.split("+")[1:] for arg in ORACLE_MODIFIERS.get(m, [])]
 
 
 def is_learned(name: str) -> bool:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bench.calibration_cache import keep_calibration, seed_calibration
-from bench.learning.configs import CONFIGS, PEER, config_args, is_learned, needs_oracle
+from bench.learning.configs import CONFIGS, PEER, config_args, is_learned, needs_oracle, oracle_args
 from bench.learning.curves import downsampled_progress
 
 DEFAULT_RESULTS = Path(__file__).resolve().parents[1] / "results" / "learning" / "cells.jsonl"
@@ -155,7 +155,7 @@ def oracle_for(cell: Cell, run_dir: Path, settings: GridSettings) -> Iterator[st
     seed_calibration(cache, state_dir, cell.env_id)
     command = oracle_command(
         cell.env_id, port=port, answerer_id=f"grid-{cell.seed}", expert_dir=_shipped_expert_dir(), state_dir=state_dir,
-        extra=["--teacher-seed", str(cell.seed), *settings.oracle_args],
+        extra=["--teacher-seed", str(cell.seed), *oracle_args(cell.config), *settings.oracle_args],
     )  # fmt: skip
     server = _spawn(command, run_dir / "oracle.log")
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -261,6 +261,7 @@ def _record(cell: Cell, settings: GridSettings, run_dir: Path, resumed: bool) ->
         "config": cell.config,
         "seed": cell.seed,
         "args": config_args(cell.config) + list(settings.extra_args),
+        "oracle_args": oracle_args(cell.config) + list(settings.oracle_args) if needs_oracle(cell.config) else [],
         "timesteps": summary["timesteps"],
         "budget": settings.budget if is_learned(cell.config) else 0,
         "eval_return_mean": evaluation["mean"],

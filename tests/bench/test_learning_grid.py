@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.learning.configs import config_args, is_learned
+from bench.learning.configs import config_args, is_learned, oracle_args
 from bench.learning.grid import append_result, finished_keys
 
 REPO = Path(__file__).resolve().parents[2]
@@ -29,6 +29,8 @@ def test_configs_compose_with_modifiers_and_name_what_is_unknown() -> None:
         config_args("nope")
     with pytest.raises(KeyError, match="unknown modifier 'fast'"):
         config_args("mix+fast")
+    assert config_args("comparison+noties") == ["--types", "comparison"]  # the oracle's, not the learner's
+    assert oracle_args("comparison+noties+shift0") == ["--equal-fraction", "0"] and oracle_args("mix") == []
 
 
 def test_a_torn_last_line_is_ignored_and_never_glued_onto(tmp_path: Path) -> None:
