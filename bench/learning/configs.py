@@ -54,6 +54,9 @@ PEER = "peer"
 
 MODIFIERS: dict[str, list[str]] = {
     "shift0": ["--reward-shift", "0"],
+    # H8: disagreement picks the pairs whose preference the masks doubt most, which are near-ties,
+    # and the paper's teacher answers near-ties "equal"; the peer's fragments are random.
+    "random_segments": ["--segment-choice", "random"],
 }
 """Modifiers of the learner's options."""
 

@@ -30,6 +30,7 @@ def test_configs_compose_with_modifiers_and_name_what_is_unknown() -> None:
     with pytest.raises(KeyError, match="unknown modifier 'fast'"):
         config_args("mix+fast")
     assert config_args("comparison+noties") == ["--types", "comparison"]  # the oracle's, not the learner's
+    assert config_args("comparison+random_segments") == ["--types", "comparison", "--segment-choice", "random"]
     assert oracle_args("comparison+noties+shift0") == ["--equal-fraction", "0"] and oracle_args("mix") == []
 
 
