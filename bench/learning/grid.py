@@ -250,6 +250,19 @@ def _add_wall(run_dir: Path, seconds: float) -> None:
     path.write_text(json.dumps(attempts))
 
 
+def code_commit() -> str | None:
+    """The commit of the code that ran (None outside a git checkout), so a record says which
+    version of the learner it measured; "+changes" marks a working tree with local edits."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True)  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
+
+
 def _record(cell: Cell, settings: GridSettings, run_dir: Path, resumed: bool) -> dict[str, object]:
     summary = json.loads((run_dir / "summary.json").read_text())
     evaluation = json.loads((run_dir / "evaluation.json").read_text())
@@ -275,6 +288,7 @@ def _record(cell: Cell, settings: GridSettings, run_dir: Path, resumed: bool) ->
         "resumed": resumed or len(attempts) > 1,
         "parallel": settings.parallel,
         "sitting": settings.sitting,
+        "commit": code_commit(),
         "feedback": summary["feedback"],
         "asked_items": summary["asked_items"],
         "reward_correlation": summary["reward_correlation"],

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -105,6 +106,8 @@ def test_an_interrupted_grid_resumes_its_cell_and_records_every_cell_once(tmp_pa
     assert learned["timesteps"] >= GRID_STEPS and learned["asked_items"] > 0
     assert len(learned["eval_returns"]) == 1 and learned["eval_deterministic"]
     assert "resuming" in (learned_dir / "learner.log").read_text()
+    assert learned["sitting"] and learned["sitting"] != records[0]["sitting"]  # two runs of the driver
+    assert re.fullmatch(r"[0-9a-f]{40}(\+changes)?", learned["commit"]), learned["commit"]
     assert _processes_under(tmp_path) == []
 
 
