@@ -21,7 +21,7 @@ from common.files import quarantine, save_npz
 from ground_truth.calibration import ReturnWindow
 from ground_truth.world import World
 from oracle_server.config import DescriptivePreferenceVariant, OracleConfig
-from oracle_server.teacher import Teacher
+from oracle_server.teacher import ComparedValues, Teacher
 from protocol import (
     ComparisonQuery,
     ComparisonReply,
@@ -75,6 +75,8 @@ class Oracle:
         self.window = ReturnWindow(
             calibration.segment_values(self.teacher.segment_value), config.rating_window, self.teacher.skip_threshold
         )
+        self.compared = ComparedValues(config.teacher.tie_window) if config.teacher.tie_window else None
+        """The scale of "equal" comparisons when it follows the segments compared (``tie_window``)."""
         self._window_path = config.world.env_state_dir / RATING_WINDOW_FILE
         if world.fresh_calibration:  # a window kept on top of another calibration set is stale
             self._window_path.unlink(missing_ok=True)
@@ -156,10 +158,13 @@ class Oracle:
         rewards = self.world.replay_pairs(segments)
         values = np.array([self.teacher.segment_value(r) for r in rewards])
         bins, rng = self.window.bins(), self.teacher.rng(query.query_id)
+        scale = bins.std if self.compared is None else self.compared.scale(values.tolist(), bins.low, bins.high)
         preferences = self._prefer_pairs(
-            values, self.teacher.perturb(values, bins.low, bins.high, rng), bins.std, bins.skip_threshold, rng
+            values, self.teacher.perturb(values, bins.low, bins.high, rng), scale, bins.skip_threshold, rng
         )
-        self.observe(segments, rewards, values.tolist())
+        kept = self.observe(segments, rewards, values.tolist())
+        if self.compared is not None:
+            self.compared.add([v for v, k in zip(values.tolist(), kept, strict=True) if k])
         return ComparisonReply(query_id=query.query_id, answerer=self.answerer_id, preferences=preferences)
 
     def _demonstration(self, query: DemonstrationQuery) -> DemonstrationReply:
@@ -268,15 +273,19 @@ class Oracle:
 
         return describe, self.teacher.skip_threshold(populated), float(true_rewards.std())
 
-    def observe(self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None) -> None:
+    def observe(
+        self, segments: Sequence[Segment], rewards: Sequence[np.ndarray], values: list[float] | None
+    ) -> list[bool]:
         """Let the rating bins (``values``: the teacher's value of each segment) and the world's
         k-means buffer follow the segments the oracle was asked about: the plausible ones only, so
-        that no asker's segment can move what every other asker is answered from."""
+        that no asker's segment can move what every other asker is answered from. Returns which
+        segments were kept."""
         keep = self.world.plausible(segments, rewards)
         if values is not None:
             self.window.add([v for v, k in zip(values, keep, strict=True) if k])
         self.world.observe([s for s, k in zip(segments, keep, strict=True) if k],
                            [r for r, k in zip(rewards, keep, strict=True) if k])  # fmt: skip
+        return list(keep)
 
     def _with_mistakes(self, rollouts: list[Rollout], horizon: int, rng: np.random.Generator) -> list[Rollout]:
         mistaken = [self.teacher.mistake(rng) for _ in rollouts]
@@ -306,6 +315,8 @@ class Oracle:
             "rating_window_extremes": [float(v) for v in (values.min(), values.max())],
             "rating_std": bins.std,
             "equal_fraction": self.config.teacher.equal_fraction,
+            "tie_window": self.config.teacher.tie_window,
+            "tie_scale": None if self.compared is None else self.compared.scale([], bins.low, bins.high),
             "max_query_steps": self.config.max_query_steps,
             "descriptive_preference": self.config.descriptive_preference.value,
             "beta": self.config.teacher.beta,
@@ -326,8 +337,9 @@ class Oracle:
 
     def _save_window(self) -> None:
         low, high = self.window.range
+        compared = np.zeros(0) if self.compared is None else self.compared.values()
         save_npz(self._window_path, returns=self.window.values(), online_count=self.window.online_count,
-                 low=low, high=high)  # fmt: skip
+                 low=low, high=high, compared=compared)  # fmt: skip
 
     def _restore_window(self) -> None:
         """Resume the persisted rating window, or quarantine it (logged) when it fails validation."""
@@ -336,6 +348,9 @@ class Oracle:
                 returns, count = data["returns"], int(data["online_count"])
                 low = float(data["low"]) if "low" in data else float(returns.min())  # saved before the range was
                 high = float(data["high"]) if "high" in data else float(returns.max())
+                compared = data.get("compared")  # empty without a tie window; absent in older files
+            if self.compared is not None and compared is not None:
+                self.compared.restore(compared, self.world.plausibility.largest_return)
             self.window.restore_online(returns, count, low, high, self.world.plausibility.largest_return)
         except (
             OSError,

@@ -29,6 +29,10 @@ gets the same noise whatever the order or concurrency of queries.
 from __future__ import annotations
 
 import hashlib
+import math
+import threading
+from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +51,11 @@ class TeacherConfig:
     """Teacher seed: with the query id, it fixes every random draw."""
     equal_fraction: float = 0.1
     """Pairs whose values differ by less than this fraction of the value std are "equal"."""
+    tie_window: int = 0
+    """Which std "equal" comparisons are measured against: 0, the rating window's (calibration, then
+    queried segments); N, that of the last N segments compared, this query's included, clipped to
+    the rating range. The authors' generator takes 10 % of the std of the segments it pairs; online
+    those are one agent's, far narrower than the calibration's experts of every quality."""
     rationality: float | None = None
     """B-Pref's Boltzmann rationality of pairwise choices (none: perfectly rational)."""
     myopia: float = 1.0
@@ -61,6 +70,8 @@ class TeacherConfig:
             raise ValueError(f"beta must be finite and >= 0, got {self.beta}")
         if not 0 <= self.equal_fraction < 1:
             raise ValueError(f"equal_fraction must be in [0, 1), got {self.equal_fraction}")
+        if self.tie_window < 0:
+            raise ValueError(f"tie_window must be >= 0 (0: the rating window's std), got {self.tie_window}")
         if self.rationality is not None and not self.rationality > 0:
             raise ValueError(
                 f"rationality must be > 0 (or None for a perfectly rational teacher), got {self.rationality}"
@@ -191,3 +202,48 @@ class Teacher:
     def mistake(self, rng: np.random.Generator) -> bool:
         """Whether this item gets a random answer."""
         return self.config.mistake_prob > 0 and bool(rng.random() < self.config.mistake_prob)
+
+
+class ComparedValues:
+    """The values of the last ``window`` segments compared, whose std is the scale of "equal"
+    comparisons when ``TeacherConfig.tie_window`` is set. Thread-safe.
+
+    Shared by every asker, as the rating window is; the values are clipped to the rating range
+    before the std, so no asker's segments can make it wider than the range's own spread.
+    """
+
+    def __init__(self, window: int) -> None:
+        if window < 1:
+            raise ValueError(f"a window of compared values needs at least 1 value, got {window}")
+        self.window = window
+        self._values: deque[float] = deque(maxlen=window)
+        self._lock = threading.Lock()
+
+    def scale(self, values: Sequence[float], low: float, high: float) -> float:
+        """The std of the window and ``values`` (a query's own, not yet added), clipped to
+        ``[low, high]``."""
+        with self._lock:
+            held = list(self._values)
+        together = np.clip(np.asarray([*held, *values], dtype=np.float64)[-self.window :], low, high)
+        return float(together.std()) if len(together) > 1 else 0.0
+
+    def add(self, values: Sequence[float]) -> None:
+        with self._lock:
+            self._values.extend(v for v in values if math.isfinite(v))
+
+    def values(self) -> np.ndarray:
+        with self._lock:
+            return np.fromiter(self._values, dtype=np.float64)
+
+    def restore(self, values: np.ndarray, largest: float) -> None:
+        """Resume persisted values.
+
+        Raises:
+            ValueError: a value is not finite or larger in magnitude than ``largest``.
+        """
+        values = np.asarray(values, dtype=np.float64).reshape(-1)
+        if not np.isfinite(values).all() or (np.abs(values) > largest).any():
+            raise ValueError(f"compared values must be finite and within +-{largest:g}")
+        with self._lock:
+            self._values.clear()
+            self._values.extend(values[-self.window :].tolist())

@@ -65,6 +65,9 @@ ORACLE_MODIFIERS: dict[str, list[str]] = {
     # synthetic teacher (the peer's) never says so. Without ties, the comparison-vs-peer gap is the
     # learners' alone (diagnosis.md, H8).
     "noties": ["--equal-fraction", "0"],
+    # H8's candidate fix: "equal" against the std of the segments compared (the authors' generator's
+    # tolerance), not the calibration's, which spans experts of every quality.
+    "tiewindow": ["--tie-window", "1000"],
 }
 """Modifiers of the cell's ``oracle-server`` options (a diagnosis: the answers are no longer the paper's)."""
 

@@ -33,6 +33,7 @@ def test_configs_compose_with_modifiers_and_name_what_is_unknown() -> None:
     assert config_args("comparison+noties") == ["--types", "comparison"]  # the oracle's, not the learner's
     assert config_args("comparison+random_segments") == ["--types", "comparison", "--segment-choice", "random"]
     assert oracle_args("comparison+noties+shift0") == ["--equal-fraction", "0"] and oracle_args("mix") == []
+    assert oracle_args("mix+tiewindow") == ["--tie-window", "1000"]
 
 
 def test_a_torn_last_line_is_ignored_and_never_glued_onto(tmp_path: Path) -> None:

@@ -181,6 +181,46 @@ def test_a_segment_compared_with_itself_is_equal(oracle: Oracle, segments: list[
     assert [p.preference for p in descriptive.preferences if p is not None] == [Preference.EQUAL] * 5
 
 
+def test_with_a_tie_window_equal_is_measured_against_the_segments_compared(
+    tiny_expert_dir: Path, tmp_path: Path, sim: MujocoSimulator, segments: list[Segment]
+) -> None:
+    """``--tie-window``: "equal" below 10 % of the std of the segments compared (the query's own
+    while the window is empty), not of the calibration's experts; the window persists with the
+    rating window."""
+    config = oracle_config(tmp_path, tiny_expert_dir, teacher=TeacherConfig(tie_window=100))
+    oracle = Oracle.create(config, "tie-window-test")
+    gamma, bins = oracle.world.calibration.gamma, oracle.window.bins()
+    try:
+        # random pairs, and random segments against themselves a few steps shorter: small gaps
+        for cut in range(1, 8):
+            pairs = (*zip(segments[0::2], segments[1::2], strict=True),
+                     *((s, truncated(s, len(s) - cut)) for s in segments[:4]))  # fmt: skip
+            values = np.array([true_return(sim, s, gamma) for pair in pairs for s in pair])
+            scale = float(np.clip(values, bins.low, bins.high).std())
+            gaps = np.abs(values[0::2] - values[1::2])
+            if ((gaps >= 0.1 * scale) & (gaps < 0.1 * bins.std)).any():
+                break  # a pair that only the segments' own std can tell apart
+        else:
+            pytest.fail("no pair that the calibration's std calls equal and the compared segments' does not")
+        assert 0 < scale < bins.std  # random behaviour spreads less than the experts of every quality
+        reply = _ask(oracle, ComparisonQuery("tie-window", TEST_ENV, pairs=pairs))
+        assert isinstance(reply, ComparisonReply)
+        for (first, second), preference in zip(values.reshape(-1, 2), reply.preferences, strict=True):
+            if abs(first - second) < 0.1 * scale:
+                assert preference is Preference.EQUAL
+            else:
+                assert preference is (Preference.FIRST if first > second else Preference.SECOND)
+        np.testing.assert_allclose(oracle.compared.values(), values, rtol=1e-6)  # type: ignore[union-attr]
+        assert oracle.status()["tie_window"] == 100
+    finally:
+        oracle.close()
+    reopened = Oracle.create(config, "tie-window-reopened")
+    try:
+        np.testing.assert_allclose(reopened.compared.values(), values, rtol=1e-6)  # type: ignore[union-attr]
+    finally:
+        reopened.close()
+
+
 def test_comparison_prefers_the_expert_over_random_behaviour(
     oracle: Oracle, sim: MujocoSimulator, segments: list[Segment], demonstrations: tuple[Segment, ...]
 ) -> None:

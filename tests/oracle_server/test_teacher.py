@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from oracle_server.teacher import Teacher, TeacherConfig, truncated_normal
+from oracle_server.teacher import ComparedValues, Teacher, TeacherConfig, truncated_normal
 from protocol import Preference
 
 BETAS = (0.05, 0.2, 0.5)
@@ -322,6 +322,7 @@ def test_draws_do_not_depend_on_other_queries() -> None:
         ("mistake_prob", 1.1),
         ("skip_quantile", -0.1),
         ("skip_quantile", 1.0),
+        ("tie_window", -1),
     ],
 )
 def test_invalid_configs_are_refused(field: str, value: float) -> None:
@@ -344,3 +345,31 @@ def test_a_correction_must_beat_the_original_by_the_equal_margin_not_by_float_no
     assert teacher.improves(260.0, 250.0, std)
     assert not teacher.improves(240.0, 250.0, std)
     assert Teacher(TeacherConfig(equal_fraction=0.0), gamma=0.99).improves(250.000022, 250.0, std)
+
+
+# --- the scale of "equal" that follows the segments compared -------------------------------------
+
+
+def test_compared_values_scale_is_the_std_of_the_window_and_the_query_clipped_to_the_range() -> None:
+    compared = ComparedValues(window=4)
+    assert compared.scale([5.0], 0.0, 100.0) == 0.0  # one value: no spread yet
+    assert compared.scale([1.0, 3.0], 0.0, 100.0) == pytest.approx(1.0)  # the query's own values
+    compared.add([1.0, 3.0, float("nan")])  # a non-finite value is never held
+    assert compared.values().tolist() == [1.0, 3.0]
+    assert compared.scale([5.0, 7.0], 0.0, 100.0) == pytest.approx(np.std([1.0, 3.0, 5.0, 7.0]))
+    compared.add([5.0, 7.0, 9.0])  # the window keeps its last 4
+    assert compared.values().tolist() == [3.0, 5.0, 7.0, 9.0]
+    # the newest 4 of window and query together; an extreme value counts at the range's edge only
+    assert compared.scale([1e9], 0.0, 10.0) == pytest.approx(np.std([5.0, 7.0, 9.0, 10.0]))
+
+
+def test_compared_values_restore_refuses_what_it_cannot_have_saved() -> None:
+    compared = ComparedValues(window=3)
+    compared.restore(np.array([1.0, 2.0, 3.0, 4.0]), largest=10.0)
+    assert compared.values().tolist() == [2.0, 3.0, 4.0]
+    for bad in (np.array([np.inf]), np.array([11.0])):
+        with pytest.raises(ValueError, match="finite and within"):
+            compared.restore(bad, largest=10.0)
+    assert compared.values().tolist() == [2.0, 3.0, 4.0]
+    with pytest.raises(ValueError, match="at least 1"):
+        ComparedValues(window=0)
