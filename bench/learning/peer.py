@@ -28,7 +28,7 @@ import json
 import sys
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,10 +48,14 @@ class TrueReturnLog(VecEnvWrapper):
 
     COLUMNS = ("time/total_timesteps", "rollout/ep_rew_mean")
 
-    def __init__(self, venv: VecEnv, path: Path, every: int = LOG_EVERY) -> None:
+    def __init__(
+        self, venv: VecEnv, path: Path, every: int = LOG_EVERY, clock: Callable[[], int] | None = None
+    ) -> None:
+        """``clock``: the agent's own step count (imitation also steps the env to sample fragments,
+        which the agent does not train on); None counts the steps taken here."""
         super().__init__(venv)
-        self.path, self.every = path, every
-        self.steps, self._last_row = 0, 0
+        self.path, self.every, self.clock = path, every, clock
+        self._taken, self._last_row = 0, 0
         self.returns: deque[float] = deque(maxlen=100)
         path.parent.mkdir(parents=True, exist_ok=True)
         with path.open("w", newline="") as f:
@@ -62,11 +66,15 @@ class TrueReturnLog(VecEnvWrapper):
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
-        self.steps += self.num_envs
+        self._taken += self.num_envs
         self.returns.extend(float(info["episode"]["r"]) for info in infos if "episode" in info)
         if self.steps - self._last_row >= self.every:
             self.write_row()
         return obs, rewards, dones, infos
+
+    @property
+    def steps(self) -> int:
+        return self._taken if self.clock is None else self.clock()
 
     def flush(self) -> None:
         """The last row, at the end of training (unless one was just written)."""
@@ -74,10 +82,10 @@ class TrueReturnLog(VecEnvWrapper):
             self.write_row()
 
     def write_row(self) -> None:
-        self._last_row = self.steps
+        self._last_row = steps = self.steps
         mean = f"{np.mean(self.returns):.4f}" if self.returns else ""
         with self.path.open("a", newline="") as f:
-            csv.writer(f).writerow((self.steps, mean))
+            csv.writer(f).writerow((steps, mean))
 
 
 def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir: Path) -> dict[str, object]:
@@ -103,7 +111,7 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
     trainer = pc.AgentTrainer(agent, reward_net, venv, rng=rng, exploration_frac=0.0)
     # as the learner: the policy sees normalised observations and rewards, the reward net raw ones
     normalised = VecNormalize(trainer.venv, norm_obs=True, norm_reward=True, gamma=recipe.gamma)
-    progress = TrueReturnLog(normalised, run_dir / "logs" / "progress.csv")
+    progress = TrueReturnLog(normalised, run_dir / "logs" / "progress.csv", clock=lambda: int(agent.num_timesteps))
     agent.set_env(progress)
     algorithm = pc.PreferenceComparisons(
         trainer,

@@ -125,6 +125,7 @@ def test_the_peer_is_a_cell_like_the_others(tmp_path: Path) -> None:
     (record,) = [json.loads(line) for line in (tmp_path / "cells.jsonl").read_text().splitlines()]
     assert record["config"] == "peer" and record["feedback"] == {"comparison": 12}
     assert record["timesteps"] >= 2048 and len(record["eval_returns"]) == 1
+    assert record["curve"]["timesteps"][-1] == record["timesteps"]  # its training curve, as a learner's
 
 
 def test_the_report_gives_iqm_intervals_ratios_and_a_figure(tmp_path: Path) -> None:
