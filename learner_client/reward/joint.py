@@ -25,8 +25,9 @@ from protocol import FeedbackType
 
 FEW_ROWS = 4
 """Batches up to this size (the agent's step: one row per env, 4 envs in the HalfCheetah and
-Walker2d recipes) are scored in numpy, larger ones in torch. From 8 rows numpy's OpenBLAS starts
-threads and one call takes 5-8 ms (``bench/scoring.py``)."""
+Walker2d recipes) are scored in numpy, larger ones in torch. On a quiet machine numpy wins at every
+size, but with the other core busy (two cells side by side) its OpenBLAS threads contend from 8
+rows and one call takes 4-8 ms (``bench/results/scoring.md``)."""
 
 VARIANCE_FLOOR = 1e-3
 """Smallest standardised variance a type is weighted by: keeps one overconfident model from taking

@@ -148,9 +148,9 @@ class TypedRewardNet(nn.Module):
     def predict_few(self, features: np.ndarray) -> np.ndarray:
         """``predict`` in numpy, for the few rows of the agent's per-step scoring: ``(B, d)`` float32
         -> ``(T, M, B)``. The first layer runs once per type, not per mask (its input is the same
-        for every mask), and numpy's small matmuls cost less than torch's: about half, for one to four
-        rows of six types (``bench/scoring.py``). The weights are copied out at the first
-        call: a stacked net is built at a publication and never trained."""
+        for every mask), and numpy's small matmuls cost less than torch's: 0.48-0.73x the time for
+        one to four rows of six types on a quiet machine (``bench/results/scoring.md``). The weights
+        are copied out at the first call: a stacked net is built at a publication and never trained."""
         if self._numpy_layers is None:
             self._numpy_layers = [
                 (getattr(self, f"w{i}").numpy().copy(), getattr(self, f"b{i}").numpy().copy(),
