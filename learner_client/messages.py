@@ -134,6 +134,12 @@ class FeedbackStats:
     rejected: int = 0
     planning_s: float = 0.0
     """Time the planner spent choosing types and segments and building queries."""
+    cpu_s: float = 0.0
+    """CPU time of the feedback process so far, all its threads."""
+    training_cpu_s: float = 0.0
+    """CPU time of its reward-training thread."""
+    planning_cpu_s: float = 0.0
+    """CPU time of its planning thread."""
     chosen: dict[str, int] = field(default_factory=dict)
     """Queries per type as chosen by the planner in this process (a resumed run counts from 0)."""
     choices: tuple[TypeChoiceMade, ...] = ()

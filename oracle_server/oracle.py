@@ -157,14 +157,15 @@ class Oracle:
         segments = [s for pair in query.pairs for s in pair]
         rewards = self.world.replay_pairs(segments)
         values = np.array([self.teacher.segment_value(r) for r in rewards])
+        listed = values.tolist()
         bins, rng = self.window.bins(), self.teacher.rng(query.query_id)
-        scale = bins.std if self.compared is None else self.compared.scale(values.tolist(), bins.low, bins.high)
+        scale = bins.std if self.compared is None else self.compared.scale(listed, bins.low, bins.high)
         preferences = self._prefer_pairs(
             values, self.teacher.perturb(values, bins.low, bins.high, rng), scale, bins.skip_threshold, rng
         )
-        kept = self.observe(segments, rewards, values.tolist())
+        kept = self.observe(segments, rewards, listed)
         if self.compared is not None:
-            self.compared.add([v for v, k in zip(values.tolist(), kept, strict=True) if k])
+            self.compared.add([v for v, k in zip(listed, kept, strict=True) if k])
         return ComparisonReply(query_id=query.query_id, answerer=self.answerer_id, preferences=preferences)
 
     def _demonstration(self, query: DemonstrationQuery) -> DemonstrationReply:

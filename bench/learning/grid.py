@@ -28,6 +28,7 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from bench.calibration_cache import keep_calibration, seed_calibration
 from bench.learning.configs import CONFIGS, PEER, config_args, is_learned, needs_oracle, oracle_args
@@ -263,6 +264,13 @@ def code_commit() -> str | None:
     return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
 
 
+def _cpu_seconds(summary: dict[str, Any]) -> dict[str, float]:
+    """CPU seconds of the last attempt: the agent's process, the feedback process, and of it reward
+    training and query planning (learners before 2026-12-18 did not count them)."""
+    names = ("agent", "feedback", "training", "planning")
+    return {name: summary[f"{name}_cpu_s"] for name in names if f"{name}_cpu_s" in summary}
+
+
 def _record(cell: Cell, settings: GridSettings, run_dir: Path, resumed: bool) -> dict[str, object]:
     summary = json.loads((run_dir / "summary.json").read_text())
     evaluation = json.loads((run_dir / "evaluation.json").read_text())
@@ -291,6 +299,7 @@ def _record(cell: Cell, settings: GridSettings, run_dir: Path, resumed: bool) ->
         "commit": code_commit(),
         "feedback": summary["feedback"],
         "asked_items": summary["asked_items"],
+        "cpu_s": _cpu_seconds(summary),
         "reward_correlation": summary["reward_correlation"],
         "curve": downsampled_progress(run_dir / "logs"),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -124,8 +124,17 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, An
             "items": _items_per_type(group),
             # per cell with a same-sitting true-reward cell: its mean ratio to them
             "speed_ratios": [float(np.mean(x)) for r in group if (x := speed_ratios(r, records))],
+            "cpu_per_kstep": _cpu_per_kstep(group),
         }
     return table
+
+
+def _cpu_per_kstep(group: list[dict[str, Any]]) -> dict[str, float]:
+    """Mean CPU seconds per 1,000 env steps, per process, over the cells that counted them in one
+    attempt (a resumed cell's counts cover its last attempt only)."""
+    counted = [r for r in group if r.get("cpu_s") and not r["resumed"] and r["timesteps"]]
+    names = sorted({name for r in counted for name in r["cpu_s"]})
+    return {n: float(np.mean([r["cpu_s"].get(n, 0.0) * 1e3 / r["timesteps"] for r in counted])) for n in names}
 
 
 def _mean_of(group: list[dict[str, Any]], key: str) -> float | None:
@@ -172,6 +181,10 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
                 f"| {config} | {len(row['seeds'])} | {row['timesteps']:,} | {row['iqm']:.0f} [{low:.0f}, {high:.0f}] "
                 f"| {ratio} | {speed} | {corr} | {items} |"
             )
+        cpu = [f"{config} {_cpu_text(row['cpu_per_kstep'])}" for config, row in configs.items() if row["cpu_per_kstep"]]
+        if cpu:
+            lines += ["", "CPU seconds per 1,000 env steps, the agent's process + the feedback process "
+                      "(of it reward training, query planning): " + "; ".join(cpu) + "."]  # fmt: skip
         ranked = sorted((c for c in configs if c in SINGLE_TYPES), key=lambda c: -configs[c]["iqm"])
         if ranked:
             lines += ["", "Single types ranked by IQM: " + " > ".join(ranked) + f"; {PAPER_RANKING}."]
@@ -179,9 +192,21 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _cpu_text(cpu: dict[str, float]) -> str:
+    text = f"{cpu.get('agent', 0.0):.2f}"
+    if cpu.get("feedback"):
+        text += f" + {cpu['feedback']:.2f} ({cpu.get('training', 0.0):.2f}, {cpu.get('planning', 0.0):.2f})"
+    return text
+
+
 def _so_far(rows: Sequence[dict[str, Any]], complete: bool = True) -> str:
     """The note " (so far)", unless every row has the grid's seeds and the set of configs is ``complete``."""
     return "" if complete and all(len(r["seeds"]) >= FULL_SEEDS for r in rows) else " (so far)"
+
+
+def _ratio_text(ratio: float, bar: float) -> str:
+    """``ratio`` to two decimals, or three where two would round a miss up to the bar (0.796 < 0.8)."""
+    return f"{ratio:.3f}" if (round(ratio, 2) >= bar) != (ratio >= bar) else f"{ratio:.2f}"
 
 
 def _verdict(met: bool) -> str:
@@ -204,7 +229,7 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
             ratio = singles[best]["iqm"] / true["iqm"]
             note = _so_far([true, *singles.values()], complete=len(singles) == len(SINGLE_TYPES))
             lines.append(f"{env}: best single type ({best}) >= 0.8x the true reward's IQM: {_verdict(ratio >= 0.8)}, "
-                         f"{ratio:.2f}x{note}.")  # fmt: skip
+                         f"{_ratio_text(ratio, 0.8)}x{note}.")  # fmt: skip
             if mix is not None:
                 low, high = singles[best]["ci"]
                 bar = singles[best]["iqm"] - (high - low) / 2
@@ -220,14 +245,14 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
     if near_true:
         env, ratio, note = max(near_true, key=lambda x: x[1])
         lines.append(f"mix >= 0.9x the true reward in at least one environment: {_verdict(ratio >= 0.9)}, "
-                     f"{ratio:.2f}x in {env}{note}.")  # fmt: skip
+                     f"{_ratio_text(ratio, 0.9)}x in {env}{note}.")  # fmt: skip
     paired = [(env, config, ratio) for env, configs in table.items() for config, row in configs.items()
               if config != "true" for ratio in row["speed_ratios"]]  # fmt: skip
     if paired:
         env, config, worst = min(paired, key=lambda x: x[2])
         lines.append(f"learner steps/s >= {SPEED_TARGET}x plain PPO in every learned cell (of {len(paired)} with a "
                      f"true-reward cell in the same sitting): {_verdict(worst >= SPEED_TARGET)}, the slowest "
-                     f"{worst:.2f}x ({env} {config}).")  # fmt: skip
+                     f"{_ratio_text(worst, SPEED_TARGET)}x ({env} {config}).")  # fmt: skip
     return lines
 
 

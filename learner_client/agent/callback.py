@@ -217,6 +217,12 @@ class FeedbackCallback(BaseCallback):
         self.logger.record("learner/relabel_s", self.relabel_s)
         self.logger.record("learner/relabels", self.relabels)
         self.logger.record("learner/planning_s", stats.planning_s)
+        # Where the CPU goes: the agent's process, and the feedback process beside it (reward
+        # training, query planning), which shares the agent's CPU when cores are scarce.
+        self.logger.record("learner/agent_cpu_s", time.process_time())
+        self.logger.record("learner/feedback_cpu_s", stats.cpu_s)
+        self.logger.record("learner/training_cpu_s", stats.training_cpu_s)
+        self.logger.record("learner/planning_cpu_s", stats.planning_cpu_s)
         self.logger.record("learner/invalid_segments", sum(self.training_env.get_attr("invalid_segments")))
         self.logger.record("learner/wait_s", self.wait_s())
 

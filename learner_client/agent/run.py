@@ -76,6 +76,12 @@ class RunSummary:
     wait_s: float = 0.0
     """Agent-thread time blocked on the feedback side (waking the planner, the model swap lock)."""
     reward_versions: int = 0
+    agent_cpu_s: float = 0.0
+    """CPU time of the agent's process (this attempt: a resumed run counts from its restart)."""
+    feedback_cpu_s: float = 0.0
+    """CPU time of the feedback process, of it its reward training and its query planning (this attempt)."""
+    training_cpu_s: float = 0.0
+    planning_cpu_s: float = 0.0
     unanswered_queries: int = 0
     """Queries still unanswered at the end (they stay pending in the query log; a resumed run asks them again)."""
 
@@ -101,6 +107,10 @@ class RunSummary:
             lines.append(
                 f"  answer latency p50 {latency}; agent waited {self.wait_s:.3f} s; "
                 f"reward scoring {self.overhead_s:.1f} s; {self.reward_versions} reward models published"
+            )
+            lines.append(
+                f"  CPU: agent {self.agent_cpu_s:.0f} s, feedback process {self.feedback_cpu_s:.0f} s "
+                f"(reward training {self.training_cpu_s:.0f} s, query planning {self.planning_cpu_s:.0f} s)"
             )
         return "\n".join(lines)
 
@@ -348,6 +358,7 @@ def _summarise(
         wall_s=wall_s,
         steps_per_s=steps / wall_s if wall_s > 0 else 0.0,
         final_return=float(np.mean(episodes)) if episodes else None,
+        agent_cpu_s=time.process_time(),
     )
     if feedback is not None:
         stats = feedback.side.stats
@@ -363,5 +374,7 @@ def _summarise(
         summary.overhead_s = feedback.reward_env.reward_seconds if feedback.reward_env is not None else 0.0
         summary.wait_s = feedback.wait_s()
         summary.reward_versions = feedback.side.models_received
+        summary.feedback_cpu_s = stats.cpu_s
+        summary.training_cpu_s, summary.planning_cpu_s = stats.training_cpu_s, stats.planning_cpu_s
     (config.run_dir / "summary.json").write_text(json.dumps(asdict(summary), indent=2))
     return summary

@@ -88,6 +88,8 @@ class QueryPlanner:
         self.chosen_per_type: dict[FeedbackType, int] = dict.fromkeys(chooser.types, 0)
         """Queries sent per type (``asked_per_type`` counts their items)."""
         self.planning_s = 0.0
+        self.planning_cpu_s = 0.0
+        """CPU time of the planning thread (``planning_s`` is its wall time, waits on answerers included)."""
         self._asked = already_asked
         self._step = 0
         self._rng = np.random.default_rng(seed)
@@ -128,7 +130,9 @@ class QueryPlanner:
 
     def _run(self) -> None:
         lower_priority()
+        cpu_at_start = time.thread_time()
         while not self._stop.is_set():
+            self.planning_cpu_s = time.thread_time() - cpu_at_start
             self._wake.wait(timeout=1.0)  # also wakes to refill after answers free in-flight slots
             self._wake.clear()
             if self._stop.is_set():

@@ -118,6 +118,8 @@ class RewardTrainer:
         self._trained_sizes: dict[FeedbackType, int] = {}
         self.after_publish: list[Callable[[], None]] = []
         """Run in this thread after each publication (held-out evaluation, replay relabelling)."""
+        self.cpu_s = 0.0
+        """CPU time of the background training thread so far (rounds, validation, publication)."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -138,7 +140,9 @@ class RewardTrainer:
     def _run(self) -> None:
         torch.set_num_threads(1)
         lower_priority()
+        cpu_at_start = time.thread_time()
         while not self._stop.is_set():
+            self.cpu_s = time.thread_time() - cpu_at_start
             try:
                 self.ingest(block_s=0.5)
                 if self.has_new_data():

@@ -109,6 +109,7 @@ def test_an_interrupted_grid_resumes_its_cell_and_records_every_cell_once(tmp_pa
     assert "resuming" in (learned_dir / "learner.log").read_text()
     assert learned["sitting"] and learned["sitting"] != records[0]["sitting"]  # two runs of the driver
     assert re.fullmatch(r"[0-9a-f]{40}(\+changes)?", learned["commit"]), learned["commit"]
+    assert learned["cpu_s"]["training"] > 0 and records[0]["cpu_s"]["feedback"] == 0  # the true reward has none
     assert _processes_under(tmp_path) == []
 
 
@@ -142,12 +143,18 @@ def test_the_report_gives_iqm_intervals_ratios_and_a_figure(tmp_path: Path) -> N
     rows = [record("true", s, v) for s, v in enumerate((100.0, 200.0, 300.0))]
     rows += [record("mix", s, v) for s, v in enumerate((50.0, 100.0, 150.0))]
     rows[-1]["sitting"] = "alone"  # no true-reward cell to compare its speed with
+    for r, agent in zip(rows, (4.0, 4.0, 4.0, 5.0, 6.0, 9.0), strict=True):
+        r["cpu_s"] = {"agent": agent, "feedback": 1.0, "training": 0.5, "planning": 0.25} if r["config"] == "mix" \
+            else {"agent": agent}  # fmt: skip
+    rows[-1]["resumed"] = True  # its counts cover its last attempt only: left out
     results.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"torn')
     assert report([str(results)]) == 0
     table = results.with_suffix(".md").read_text()
     assert "| mix | 3 | 2,000 | 100 [" in table and "| 0.50 | 80 (0.80, 2 of 3) | 0.50 | cmp 10 |" in table
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.50x in HalfCheetah-v5." in table
     assert "(of 2 with a true-reward cell in the same sitting): **met**, the slowest 0.80x" in table
+    # per 1,000 steps (2,000 steps a cell): the mix's two counted cells, the true reward's three
+    assert "mix 2.75 + 0.50 (0.25, 0.12); true 2.00." in table
     assert results.with_suffix(".png").stat().st_size > 10_000
     assert report([str(tmp_path / "missing.jsonl")]) == 2
 
@@ -176,3 +183,8 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     assert "HalfCheetah-v5: mix >= best single minus its CI half-width (700): **met**, 800 (so far)." in lines
     assert "HalfCheetah-v5: comparison-only >= the peer: **missed**, 850 against 900." in lines
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in lines
+    # a miss that two decimals would round up to the bar shows a third
+    table["HalfCheetah-v5"]["mix"] = row(896, 3)
+    assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.896x in HalfCheetah-v5." in targets(
+        table  # type: ignore[arg-type]
+    )

@@ -57,10 +57,14 @@ def test_a_short_run_asks_every_type_and_learns(first_run: Path) -> None:
     assert summary["wait_s"] < 1.0, summary  # the agent never waits on the network
     assert summary["reward_correlation"], summary
     assert summary["asked_per_type"] and sum(summary["asked_per_type"].values()) == summary["asked_items"], summary
+    # where the CPU went: the feedback process trained models and planned queries, within its own total
+    assert summary["agent_cpu_s"] > 0 and summary["training_cpu_s"] > 0 and summary["planning_cpu_s"] > 0, summary
+    assert summary["training_cpu_s"] + summary["planning_cpu_s"] <= summary["feedback_cpu_s"], summary
     with (first_run / "logs" / "progress.csv").open() as f:
         progress = list(csv.DictReader(f))
     header = set(progress[0])
     assert {"reward/version", "feedback/asked_items", "rollout/ep_rew_mean", "learner/wait_s"} <= header
+    assert {"learner/agent_cpu_s", "learner/feedback_cpu_s", "learner/training_cpu_s"} <= header, header
     assert [int(r["time/total_timesteps"]) for r in progress] == list(range(1000, 6001, 1000))  # --log-interval
     assert {"rollout/learned_ep_rew_mean", "feedback/asked_rating", "chooser/chosen_rating"} <= header, header
     assert {f"reward/{loss}_{t}" for t in labelled for loss in ("train_loss", "validation_loss")} & header, header
