@@ -172,6 +172,9 @@ class LearnerConfig:
         default_factory=dict, metadata=option(parse=parse_weights, show=_show_weights)
     )
     """Cost of one item per type for type_choice uncertainty, e.g. demonstration=3 (none: 1 each)."""
+    type_floor: float = 0.0
+    """Under type_choice uncertainty, the least share of the asked items each trained type gets, e.g. 0.05
+    (0: none): a type the scores starve keeps enough feedback for its gate to measure it (diagnosis.md H9)."""
     segment_choice: SegmentChoice = SegmentChoice.DISAGREEMENT
     """Which recorded segments a query asks about."""
     combination: Combination = Combination.INVERSE_VARIANCE

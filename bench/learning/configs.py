@@ -46,6 +46,9 @@ CONFIGS: dict[str, list[str]] = {
     # give the best-validated types most of the say. With the front-loaded schedule: today's default.
     "mix_gate4": ["--types", "all", "--gate-power", "4", "--schedule", "uniform"],
     "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing"],
+    # H9: the mix asked descriptions, the best type alone, only their first 8 items on two seeds of
+    # three: its gate stayed low because it was not asked. Each trained type keeps 5 % of the items.
+    "mix_floor": ["--types", "all", "--type-floor", "0.05"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 

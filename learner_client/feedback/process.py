@@ -70,6 +70,7 @@ from learner_client.reward.trainer import RewardTrainer, TrainerConfig
 from learner_client.segments import RecordedSegment, SegmentPool, random_rollout_from
 from network.trust import TrustedAnswerers
 from network.zenoh_config import default_config_file, zenoh_config
+from protocol import FeedbackType
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS
 
 log = logging.getLogger(__name__)
@@ -108,7 +109,7 @@ def validate(config: LearnerConfig) -> None:
         raise ValueError("give --connect (or --listen, or a --zenoh-config with endpoints) for the answerers, "
                          "or use --reward true")  # fmt: skip
     TrustedAnswerers.parse(config.answerers)
-    TypeChooser(config.feedback_types, config.type_choice, config.type_mix, config.type_costs)
+    TypeChooser(config.feedback_types, config.type_choice, config.type_mix, config.type_costs, floor=config.type_floor)
     config.schedule_for()
     if not 1 <= config.items_per_query <= MAX_ITEMS:
         raise ValueError(f"items per query must be 1-{MAX_ITEMS} (the protocol's limit), got {config.items_per_query}")
@@ -163,7 +164,12 @@ class _Child:
         asked_before = {key: n for key, n in self.store.counts().items() if key[1] is not QueryStatus.FAILED}
         already = sum(asked_before.values())
         chooser = TypeChooser(
-            config.feedback_types, config.type_choice, config.type_mix, config.type_costs, seed=config.seed
+            config.feedback_types,
+            config.type_choice,
+            config.type_mix,
+            config.type_costs,
+            seed=config.seed,
+            floor=config.type_floor,
         )
         self.planner = QueryPlanner(
             config.env_id,
@@ -176,6 +182,7 @@ class _Child:
             self.dispatcher,
             self.joint_reward,
             already_asked=already,
+            asked_before=_per_type(asked_before),
             seed=config.seed,
         )
         for (feedback_type, _), n in asked_before.items():  # items asked per type, across a resume
@@ -320,6 +327,14 @@ def _child_main(config: LearnerConfig, spec: EncoderSpec, inbox: Any, outbox: An
     child = _Child(config, spec, outbox)
     outbox.put(Ready())
     child.run(inbox, terminated)
+
+
+def _per_type(counts: dict[tuple[FeedbackType, QueryStatus], int]) -> dict[FeedbackType, int]:
+    """Items per type, over the statuses given."""
+    per_type: dict[FeedbackType, int] = {}
+    for (feedback_type, _), n in counts.items():
+        per_type[feedback_type] = per_type.get(feedback_type, 0) + n
+    return per_type
 
 
 def _exit_with_parent(parent_pid: int) -> None:

@@ -114,8 +114,9 @@ class TypeDecision:
     Attributes:
         chosen: the type chosen.
         strategy: how it was chosen.
-        reason: ``untrained first`` (a type without a model, in turn), ``highest score`` (the
-            uncertainty choice), ``in turn`` (round robin), ``drawn`` (random, mix).
+        reason: ``untrained first`` (a type without a model, in turn), ``below its floor`` (the
+            type furthest below its share floor), ``highest score`` (the uncertainty choice),
+            ``in turn`` (round robin), ``drawn`` (random, mix).
         uncertainties: each available type's uncertainty as given (inf: no model yet).
         weights: what each available type's uncertainty was multiplied by in its score (its gate,
             at least ``GATE_FLOOR``, over its cost); under ``mix``, its draw probability; empty
@@ -153,10 +154,15 @@ class TypeChooser:
         mix: Mapping[FeedbackType, float] | None = None,
         costs: Mapping[FeedbackType, float] | None = None,
         seed: int = 0,
+        floor: float = 0.0,
     ) -> None:
         if not types:
             raise ValueError("at least one feedback type is needed")
         self.types, self.strategy = tuple(FeedbackType(t) for t in types), TypeChoice(strategy)
+        if not (np.isfinite(floor) and 0 <= floor * len(self.types) <= 1):
+            raise ValueError(f"a type's share floor must be in [0, 1/{len(self.types)}] for {len(self.types)} types, "
+                             f"got {floor}")  # fmt: skip
+        self.floor = float(floor)
         if len(set(self.types)) != len(self.types):
             raise ValueError(f"each feedback type once, got {[t.value for t in self.types]}")
         self.costs = {t: float((costs or {}).get(t, 1.0)) for t in self.types}
@@ -179,9 +185,14 @@ class TypeChooser:
         uncertainties: Mapping[FeedbackType, float] | None = None,
         available: Collection[FeedbackType] | None = None,
         gates: Mapping[FeedbackType, float] | None = None,
+        asked: Mapping[FeedbackType, int] | None = None,
     ) -> FeedbackType | None:
         """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy), among
         the ``available`` ones (those a live answerer serves; default all); None if none is.
+
+        With a share ``floor`` and the items ``asked`` per type so far, a trained type whose share
+        of the available types' items is below the floor goes first (the furthest below): a type
+        the scores starve keeps enough feedback for its gate to measure it (diagnosis.md, H9).
 
         Under ``uncertainty``, each type's uncertainty is multiplied by its gate (``gates``, its
         validation quality, at least ``GATE_FLOOR``): the most uncertain of the types whose models
@@ -189,7 +200,7 @@ class TypeChooser:
         the feedback no better than chance takes the budget (HalfCheetah: descriptive preferences got
         258 of 346 items at 100k steps, demonstrations, the best validated type, 8).
         """
-        self.last = self._decide(uncertainties, available, gates)
+        self.last = self._decide(uncertainties, available, gates, asked or {})
         return None if self.last is None else self.last.chosen
 
     def _decide(
@@ -197,6 +208,7 @@ class TypeChooser:
         uncertainties: Mapping[FeedbackType, float] | None,
         available: Collection[FeedbackType] | None,
         gates: Mapping[FeedbackType, float] | None,
+        asked: Mapping[FeedbackType, int],
     ) -> TypeDecision | None:
         types = self.types if available is None else tuple(t for t in self.types if t in available)
         if not types:
@@ -225,6 +237,11 @@ class TypeChooser:
             chosen = untrained[self._turn % len(untrained)]
             self._turn += 1
             return TypeDecision(chosen, self.strategy, "untrained first", given, factors)
+        total = sum(asked.get(t, 0) for t in types)
+        below = [t for t in types if total and asked.get(t, 0) < self.floor * total]
+        if below:
+            chosen = min(below, key=lambda t: asked.get(t, 0))
+            return TypeDecision(chosen, self.strategy, "below its floor", given, factors)
         scores = {t: given[t] * gate[t] / self.costs[t] for t in types}
         return TypeDecision(max(types, key=scores.__getitem__), self.strategy, "highest score", given, factors, scores)
 

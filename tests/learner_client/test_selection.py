@@ -146,6 +146,27 @@ def test_uncertainty_is_weighed_by_each_types_validation_gate_with_a_floor() -> 
     assert chooser.choose({R: 1.0, C: 0.1, D: 0.5}, gates={R: 0.0, C: 0.0, D: 0.9}) is D
 
 
+def test_a_share_floor_asks_the_starved_type_until_it_has_its_share() -> None:
+    """H9: a type the scores never pick (low gate, low uncertainty) still gets ``floor`` of the items."""
+    chooser = TypeChooser((R, C, D), TypeChoice.UNCERTAINTY, floor=0.1)
+    uncertain, gates = {R: 1.0, C: 3.0, D: 0.1}, {R: 0.5, C: 0.5, D: 0.05}
+    assert chooser.choose(uncertain, gates=gates, asked={R: 40, C: 50, D: 9}) is D  # 9 of 99 < 10 %
+    assert chooser.last is not None and chooser.last.reason == "below its floor"
+    assert chooser.choose(uncertain, gates=gates, asked={R: 40, C: 50, D: 10}) is C  # 10 of 100: the scores again
+    # the furthest below goes first; a type not served does not count
+    assert chooser.choose(uncertain, gates=gates, asked={R: 2, C: 90, D: 5}) is R
+    assert chooser.choose(uncertain, {C, D}, gates, asked={R: 0, C: 90, D: 5}) is D
+    # untrained types still go first, and without a floor nothing changes
+    assert chooser.choose({R: float("inf"), C: 3.0, D: 0.1}, gates=gates, asked={R: 0, C: 90, D: 0}) is R
+    assert TypeChooser((R, C, D), TypeChoice.UNCERTAINTY).choose(uncertain, gates=gates, asked={C: 90}) is C
+
+
+@pytest.mark.parametrize("floor", [-0.1, 0.34, float("nan")])
+def test_a_share_floor_the_types_cannot_all_have_is_refused(floor: float) -> None:
+    with pytest.raises(ValueError, match="share floor"):
+        TypeChooser((R, C, D), TypeChoice.UNCERTAINTY, floor=floor)
+
+
 def test_each_choice_is_kept_with_what_it_weighed() -> None:
     """``last``: the run's log shows the type chosen beside every type's uncertainty, weight and score."""
     chooser = TypeChooser((R, C, D), TypeChoice.UNCERTAINTY, costs={D: 2.0})
