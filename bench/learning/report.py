@@ -189,6 +189,8 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         if ranked:
             lines += ["", "Single types ranked by IQM: " + " > ".join(ranked) + f"; {PAPER_RANKING}."]
     lines += ["", "## Targets", "", *(f"- {line}" for line in targets(table))]
+    lines += ["", "Why a target is missed, from measurements (items and gates per type over training, the "
+              "chooser's picks, CPU per process): `bench/results/learning/diagnosis.md`."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
