@@ -108,9 +108,11 @@ def test_the_summary_says_items_asked_against_training_items_per_type() -> None:
         env_id="Hopper-v5", algorithm="ppo", reward="learned", timesteps=20_000, wall_s=100.0, steps_per_s=200.0,
         final_return=40.0, feedback={"rating": 48, "description": 159, "correction": 10},
         unlabelled={"rating": 2, "correction": 40}, asked_per_type={"rating": 50, "description": 50, "correction": 50},
-        asked_items=150, unanswered_queries=1,
+        asked_items=150, unanswered_queries=1, agent_cpu_s=120.0, feedback_cpu_s=30.0, training_cpu_s=20.0,
+        planning_cpu_s=5.0,
     )  # fmt: skip
     text = summary.describe()
+    assert "CPU: agent 120 s, feedback process 30 s (reward training 20 s, query planning 5 s)" in text
     assert "20,000 steps" in text
     assert (
         "items asked -> training items: rating 50 -> 48 (2 unlabelled), description 50 -> 159, correction 50 -> 10"
