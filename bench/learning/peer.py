@@ -11,7 +11,8 @@ pins and the peer trains on the same v5 environments as every other cell:
 expert recipe (the learner's, with the same observation and reward normalisation), the same
 steps, the same number of comparisons as the learner's budget, fragments of 50 steps, imitation's
 synthetic gatherer on the true reward (its defaults: Bradley-Terry choices on undiscounted returns
-at temperature 1, so near-ties are coin flips and no pair is "equal"), its defaults elsewhere
+at temperature 1, so near-ties are coin flips and no pair is "equal"), episodes of any length
+(``allow_variable_horizon``: Walker2d-v5 ends on a fall), its defaults elsewhere
 (reward net ``BasicRewardNet`` on (s, a) with input normalisation, 10 % of the comparisons at the
 start, a hyperbolic schedule, ``exploration_frac`` 0). It writes ``agent.zip``,
 ``normalization.npz``, ``config.json``, ``summary.json`` and ``logs/progress.csv`` (its training
@@ -122,6 +123,9 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
         reward_trainer=pc.BasicRewardTrainer(pc.PreferenceModel(reward_net), pc.CrossEntropyRewardLoss(), rng=rng),
         fragment_length=50,
         initial_comparison_frac=0.1,
+        # Walker2d and Hopper end on a fall, so episodes vary in length; imitation refuses them unless
+        # told (termination leaks reward: the same survival signal the learner's reward shift gives).
+        allow_variable_horizon=True,
     )
     started = time.perf_counter()
     algorithm.train(total_timesteps=timesteps, total_comparisons=comparisons)

@@ -115,7 +115,8 @@ def test_an_interrupted_grid_resumes_its_cell_and_records_every_cell_once(tmp_pa
 
 @pytest.mark.slow
 def test_the_peer_is_a_cell_like_the_others(tmp_path: Path) -> None:
-    """imitation's PreferenceComparisons through the same driver, recorded and evaluated the same way."""
+    """imitation's PreferenceComparisons through the same driver, recorded and evaluated the same way
+    (Swimmer: a few thousand random steps on Walker2d hold no episode as long as a fragment)."""
     command = [
         sys.executable, "-m", "bench.learning.grid", "--envs", "Swimmer-v5", "--configs", "peer", "--seeds", "0",
         "--timesteps", "2048", "--budget", "12", "--episodes", "1", "--runs-dir", str(tmp_path / "runs"),
