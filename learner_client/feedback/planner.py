@@ -62,7 +62,6 @@ class QueryPlanner:
         dispatcher: sends queries.
         joint_reward: the published reward models (for uncertainty and disagreement).
         already_asked: items asked (and not failed) before this process started (a resumed run).
-        asked_before: the same per type (the chooser's share floor counts the whole run).
         seed: for the segment choice.
     """
 
@@ -79,7 +78,6 @@ class QueryPlanner:
         joint_reward: JointReward,
         already_asked: int = 0,
         seed: int = 0,
-        asked_before: dict[FeedbackType, int] | None = None,
     ) -> None:
         self.env_id, self.pool, self.schedule, self.chooser = env_id, pool, schedule, chooser
         self.segment_choice, self.items_per_query, self.max_in_flight = segment_choice, items_per_query, max_in_flight
@@ -93,7 +91,6 @@ class QueryPlanner:
         self.planning_cpu_s = 0.0
         """CPU time of the planning thread (``planning_s`` is its wall time, waits on answerers included)."""
         self._asked = already_asked
-        self._asked_in_run = {t: (asked_before or {}).get(t, 0) for t in chooser.types}
         self._step = 0
         self._rng = np.random.default_rng(seed)
         self._cache = PredictionCache()
@@ -174,7 +171,7 @@ class QueryPlanner:
             for asked_type, asked in self.asked_per_type.items():
                 if asked and not np.isfinite(uncertainties.get(asked_type, np.inf)):
                     uncertainties[asked_type] = 0.0
-            feedback_type = self.chooser.choose(uncertainties, available, self._gates(), self._asked_in_run)
+            feedback_type = self.chooser.choose(uncertainties, available, self._gates(), self.asked_per_type)
             if feedback_type is None:
                 break  # no live answerer serves any of our types (yet)
             n = min(self.items_per_query, shortfall)
@@ -192,7 +189,6 @@ class QueryPlanner:
             self._asked_segments.update(s.sequence for item in items for s in item)
             self._asked += len(items)
             self.asked_per_type[feedback_type] += len(items)
-            self._asked_in_run[feedback_type] += len(items)
             self.chosen_per_type[feedback_type] += 1
             if self.chooser.last is not None:
                 self.planned.append(PlannedQuery(step, len(items), self.chooser.last))

@@ -70,7 +70,6 @@ from learner_client.reward.trainer import RewardTrainer, TrainerConfig
 from learner_client.segments import RecordedSegment, SegmentPool, random_rollout_from
 from network.trust import TrustedAnswerers
 from network.zenoh_config import default_config_file, zenoh_config
-from protocol import FeedbackType
 from protocol.limits import MAX_ITEMS, MAX_SEGMENT_STEPS
 
 log = logging.getLogger(__name__)
@@ -182,7 +181,6 @@ class _Child:
             self.dispatcher,
             self.joint_reward,
             already_asked=already,
-            asked_before=_per_type(asked_before),
             seed=config.seed,
         )
         for (feedback_type, _), n in asked_before.items():  # items asked per type, across a resume
@@ -327,14 +325,6 @@ def _child_main(config: LearnerConfig, spec: EncoderSpec, inbox: Any, outbox: An
     child = _Child(config, spec, outbox)
     outbox.put(Ready())
     child.run(inbox, terminated)
-
-
-def _per_type(counts: dict[tuple[FeedbackType, QueryStatus], int]) -> dict[FeedbackType, int]:
-    """Items per type, over the statuses given."""
-    per_type: dict[FeedbackType, int] = {}
-    for (feedback_type, _), n in counts.items():
-        per_type[feedback_type] = per_type.get(feedback_type, 0) + n
-    return per_type
 
 
 def _exit_with_parent(parent_pid: int) -> None:
