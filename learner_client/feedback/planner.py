@@ -12,6 +12,7 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,6 +64,8 @@ class QueryPlanner:
         joint_reward: the published reward models (for uncertainty and disagreement).
         already_asked: items asked (and not failed) before this process started (a resumed run).
         seed: for the segment choice.
+        yields: training items per answered item, per type, read at each choice (the trainer's
+            ``yields``), for a chooser that scores per asked item (None: not counted).
     """
 
     def __init__(
@@ -78,10 +81,11 @@ class QueryPlanner:
         joint_reward: JointReward,
         already_asked: int = 0,
         seed: int = 0,
+        yields: Callable[[], Mapping[FeedbackType, float]] | None = None,
     ) -> None:
         self.env_id, self.pool, self.schedule, self.chooser = env_id, pool, schedule, chooser
         self.segment_choice, self.items_per_query, self.max_in_flight = segment_choice, items_per_query, max_in_flight
-        self.dispatcher, self.joint_reward = dispatcher, joint_reward
+        self.dispatcher, self.joint_reward, self.yields = dispatcher, joint_reward, yields
         self.asked_per_type: dict[FeedbackType, int] = dict.fromkeys(chooser.types, 0)
         self.planned: deque[PlannedQuery] = deque(maxlen=10_000)
         """The queries sent and their type choices, oldest first, until taken (``take_planned``)."""
@@ -171,7 +175,8 @@ class QueryPlanner:
             for asked_type, asked in self.asked_per_type.items():
                 if asked and not np.isfinite(uncertainties.get(asked_type, np.inf)):
                     uncertainties[asked_type] = 0.0
-            feedback_type = self.chooser.choose(uncertainties, available, self._gates(), self.asked_per_type)
+            yields = None if self.yields is None else self.yields()
+            feedback_type = self.chooser.choose(uncertainties, available, self._gates(), self.asked_per_type, yields)
             if feedback_type is None:
                 break  # no live answerer serves any of our types (yet)
             n = min(self.items_per_query, shortfall)

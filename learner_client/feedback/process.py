@@ -182,6 +182,7 @@ class _Child:
             self.joint_reward,
             already_asked=already,
             seed=config.seed,
+            yields=self.trainer.yields if config.type_yield else None,
         )
         for (feedback_type, _), n in asked_before.items():  # items asked per type, across a resume
             if feedback_type in self.planner.asked_per_type:

@@ -5,7 +5,8 @@ spread of its own masks' predictions on candidate behaviour, in units of that ty
 std, so ratings (MSE onto [-1, 1]) and preferences (Bradley-Terry utilities) are compared on one
 scale (the authors compared raw uncertainties across types). A type with no model yet is asked
 first. An optional cost per type divides its score (a demonstration costs a person more than a
-rating).
+rating); optionally its yield, the training items one answered item gives (a description labels
+every cluster its segment covers), multiplies it.
 
 Segments: random, or ensemble disagreement within the chosen type's model (spread of the predicted
 segment return for single-segment types, of the preference probability for pairs), among a random
@@ -119,8 +120,8 @@ class TypeDecision:
             ``in turn`` (round robin), ``drawn`` (random, mix).
         uncertainties: each available type's uncertainty as given (inf: no model yet).
         weights: what each available type's uncertainty was multiplied by in its score (its gate,
-            at least ``GATE_FLOOR``, over its cost); under ``mix``, its draw probability; empty
-            for round robin and random.
+            at least ``GATE_FLOOR``, times its yield where counted, over its cost); under ``mix``,
+            its draw probability; empty for round robin and random.
         scores: uncertainty x weight of each available type (``uncertainty`` strategy only).
     """
 
@@ -186,6 +187,7 @@ class TypeChooser:
         available: Collection[FeedbackType] | None = None,
         gates: Mapping[FeedbackType, float] | None = None,
         asked: Mapping[FeedbackType, int] | None = None,
+        yields: Mapping[FeedbackType, float] | None = None,
     ) -> FeedbackType | None:
         """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy), among
         the ``available`` ones (those a live answerer serves; default all); None if none is.
@@ -199,8 +201,12 @@ class TypeChooser:
         explain the feedback. Without it, a type whose masks disagree most while its model orders
         the feedback no better than chance takes the budget (HalfCheetah: descriptive preferences got
         258 of 346 items at 100k steps, demonstrations, the best validated type, 8).
+
+        With ``yields`` (training items per answered item, per type; 1 where missing), the score
+        is per asked item: a type whose one item labels many (descriptions: one per cluster its
+        segment covers) removes that much more of its uncertainty (diagnosis.md, H9).
         """
-        self.last = self._decide(uncertainties, available, gates, asked or {})
+        self.last = self._decide(uncertainties, available, gates, asked or {}, yields or {})
         return None if self.last is None else self.last.chosen
 
     def _decide(
@@ -209,6 +215,7 @@ class TypeChooser:
         available: Collection[FeedbackType] | None,
         gates: Mapping[FeedbackType, float] | None,
         asked: Mapping[FeedbackType, int],
+        yields: Mapping[FeedbackType, float],
     ) -> TypeDecision | None:
         types = self.types if available is None else tuple(t for t in self.types if t in available)
         if not types:
@@ -231,7 +238,7 @@ class TypeChooser:
         if uncertainties is None:
             raise ValueError("the uncertainty strategy needs the types' uncertainties")
         gate = {t: 1.0 if gates is None else max(float(gates.get(t, 1.0)), GATE_FLOOR) for t in types}
-        factors = {t: gate[t] / self.costs[t] for t in types}
+        factors = {t: gate[t] * float(yields.get(t, 1.0)) / self.costs[t] for t in types}
         untrained = [t for t in types if not np.isfinite(given[t])]
         if untrained:  # a type with no model yet: ask it first, in turn
             chosen = untrained[self._turn % len(untrained)]
@@ -242,7 +249,7 @@ class TypeChooser:
         if below:
             chosen = min(below, key=lambda t: asked.get(t, 0))
             return TypeDecision(chosen, self.strategy, "below its floor", given, factors)
-        scores = {t: given[t] * gate[t] / self.costs[t] for t in types}
+        scores = {t: given[t] * factors[t] for t in types}
         return TypeDecision(max(types, key=scores.__getitem__), self.strategy, "highest score", given, factors, scores)
 
 

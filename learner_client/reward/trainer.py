@@ -27,6 +27,7 @@ from learner_client.reward.losses import preference_loss, regression_loss, set_v
 from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from learner_client.reward.validation import gates, validation_quality
 from protocol import FeedbackType, Query, Reply
+from protocol.kinds import answered_items
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +112,8 @@ class RewardTrainer:
         self.rounds: list[RoundStats] = []
         self.rejected = 0
         """Replies that could not be turned into items (logged)."""
+        self.answered: dict[FeedbackType, int] = dict.fromkeys(types, 0)
+        """Items answered per type, labelled or not (a description's one item trains one item per cluster)."""
         self._rng = np.random.default_rng(config.seed)
         self._fitted_at = 0
         self.quality: dict[FeedbackType, float | None] = {}
@@ -172,11 +175,13 @@ class RewardTrainer:
         if dataset is None:
             return 0
         try:
-            return dataset.add(labelled_items(query, reply, self.encoder, self.random_rollout))
+            added = dataset.add(labelled_items(query, reply, self.encoder, self.random_rollout))
         except (ValueError, KeyError) as error:
             self.rejected += 1
             log.warning("reply %s to %s not used: %s", reply.query_id, query.feedback_type.value, error)
             return 0
+        self.answered[query.feedback_type] += len(answered_items(reply))
+        return added
 
     def has_new_data(self) -> bool:
         return any(len(d) != self._trained_sizes.get(t, 0) for t, d in self.datasets.items())
@@ -343,3 +348,9 @@ class RewardTrainer:
     def counts(self) -> dict[FeedbackType, int]:
         """Labelled items per learned type."""
         return {t: len(d) for t, d in self.datasets.items()}
+
+    def yields(self) -> dict[FeedbackType, float]:
+        """Training items per answered item, per type answered so far: one for a labelled segment or
+        pair, the clusters it covers for a description (~20 on HalfCheetah-v5), less where answers
+        carry no label (a correction that found nothing better)."""
+        return {t: len(self.datasets[t]) / n for t, n in self.answered.items() if n}

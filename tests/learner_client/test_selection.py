@@ -161,6 +161,19 @@ def test_a_share_floor_asks_the_starved_type_until_it_has_its_share() -> None:
     assert TypeChooser((R, C, D), TypeChoice.UNCERTAINTY).choose(uncertain, gates=gates, asked={C: 90}) is C
 
 
+def test_yields_score_each_type_per_asked_item() -> None:
+    """H9: a type whose one answered item trains many (descriptions: one per cluster) is worth that
+    many times its uncertainty; a type without a measured yield counts 1."""
+    chooser = TypeChooser((R, C, D), TypeChoice.UNCERTAINTY)
+    uncertain, gates = {R: 1.0, C: 3.0, D: 0.5}, {R: 0.5, C: 0.5, D: 0.2}
+    assert chooser.choose(uncertain, gates=gates) is C  # scores 0.5, 1.5, 0.1
+    assert chooser.choose(uncertain, gates=gates, yields={D: 20.0}) is D  # 0.5, 1.5, 2.0
+    assert chooser.last is not None and chooser.last.weights[D] == pytest.approx(0.2 * 20.0)
+    assert chooser.last.scores == pytest.approx({R: 0.5, C: 1.5, D: 2.0})
+    # a type whose answers labelled nothing is not asked on its score
+    assert chooser.choose(uncertain, gates=gates, yields={C: 0.0}) is R
+
+
 @pytest.mark.parametrize("floor", [-0.1, 0.34, float("nan")])
 def test_a_share_floor_the_types_cannot_all_have_is_refused(floor: float) -> None:
     with pytest.raises(ValueError, match="share floor"):

@@ -17,6 +17,7 @@ from learner_client.reward.model import FeatureEncoder, RewardNetConfig
 from learner_client.reward.trainer import RewardTrainer, TrainerConfig
 from protocol import (
     Backend,
+    ClusterDescription,
     ComparisonQuery,
     ComparisonReply,
     Correction,
@@ -24,6 +25,7 @@ from protocol import (
     CorrectionReply,
     DemonstrationQuery,
     DemonstrationReply,
+    Description,
     DescriptionQuery,
     DescriptionReply,
     FeedbackType,
@@ -315,6 +317,26 @@ def test_malformed_replies_are_counted_and_leave_the_datasets_unchanged() -> Non
     expected = PairSet(trainer.encoder.raw(good[1].observations, good[1].actions), np.ones(STEPS))
     assert np.array_equal(arrays["x2"][0], expected.features) and np.array_equal(arrays["y"], [0.0])
     assert trainer.train_round().epochs[FeedbackType.COMPARISON] >= 1
+
+
+def test_yields_count_training_items_per_answered_item_of_each_type() -> None:
+    """H9: a description's one item trains one item per cluster its segment covers; a skipped item
+    trains none; a type not answered yet has no yield."""
+    types = (FeedbackType.RATING, FeedbackType.DESCRIPTION, FeedbackType.CORRECTION)
+    trainer = make_trainer(types)
+    segments = synthetic_segments(8, seed=12)
+    assert trainer.yields() == {}
+    for query, reply in answered_ratings(segments, "r"):
+        trainer.add(query, reply)
+    clusters = tuple(ClusterDescription(c, np.full(OBS_DIM, float(c)), np.zeros(ACT_DIM), 0.1 * c, 5) for c in range(3))
+    description = Description.from_clusters(np.array([0, 0, 1, 1, 1, 2, 2, 2, 2, 2]), clusters)
+    query = DescriptionQuery("d", ENV, (segments[0], segments[1]))
+    assert trainer.add(query, DescriptionReply("d", "a1", (description, None))) == 3
+    assert trainer.yields() == {FeedbackType.RATING: 1.0, FeedbackType.DESCRIPTION: 1.5}
+    assert trainer.answered == {FeedbackType.RATING: 8, FeedbackType.DESCRIPTION: 2, FeedbackType.CORRECTION: 0}
+    # a rejected reply is not counted as answered
+    assert trainer.add(query, DescriptionReply("other", "a1", (description, None))) == 0
+    assert trainer.answered[FeedbackType.DESCRIPTION] == 2
 
 
 # --- validation gates: a confidently wrong type gets no say ---------------------------------------
