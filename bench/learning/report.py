@@ -188,10 +188,38 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         ranked = sorted((c for c in configs if c in SINGLE_TYPES), key=lambda c: -configs[c]["iqm"])
         if ranked:
             lines += ["", "Single types ranked by IQM: " + " > ".join(ranked) + f"; {PAPER_RANKING}."]
+    unshifted = without_shift(table)
+    if unshifted:
+        lines += ["", "## Without the survival shift", "",
+                  "Each `+shift0` config beside the same config with the learner's default shift (a constant added "
+                  "to the standardised learned reward, which keeps being alive worth something where episodes end "
+                  "on a fall): what the learned reward does on its own.", ""]  # fmt: skip
+        lines += [f"- {line}" for line in unshifted]
     lines += ["", "## Targets", "", *(f"- {line}" for line in targets(table))]
     lines += ["", "Why a target is missed, from measurements (items and gates per type over training, the "
               "chooser's picks, CPU per process): `bench/results/learning/diagnosis.md`."]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def without_shift(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    """Per environment, each ``<config>+shift0`` against ``<config>`` (where recorded), both also as a
+    ratio to the true reward's IQM."""
+    lines = []
+    for env, configs in table.items():
+        true = configs.get("true")
+        for config, row in configs.items():
+            base = config.removesuffix("+shift0")
+            if base == config:
+                continue
+            shifted = _with_ratio(configs[base], true) if base in configs else "not recorded"
+            lines.append(f"{env} {base}: without the shift {_with_ratio(row, true)}, with it {shifted}.")
+    return lines
+
+
+def _with_ratio(row: dict[str, Any], true: dict[str, Any] | None) -> str:
+    ratio = f", {row['iqm'] / true['iqm']:.2f}x true" if true and true["iqm"] > 0 else ""
+    seeds = len(row["seeds"])
+    return f"{row['iqm']:.0f} ({seeds} seed{'s' if seeds != 1 else ''}{ratio})"
 
 
 def _cpu_text(cpu: dict[str, float]) -> str:

@@ -161,7 +161,7 @@ def test_the_report_gives_iqm_intervals_ratios_and_a_figure(tmp_path: Path) -> N
 
 
 def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> None:
-    from bench.learning.report import same_sitting, targets
+    from bench.learning.report import same_sitting, targets, without_shift
 
     def cell(end: str, wall_s: float, sitting: str = "") -> dict[str, object]:
         return {"finished_at": end, "wall_s": wall_s, "sitting": sitting}
@@ -184,6 +184,18 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     assert "HalfCheetah-v5: mix >= best single minus its CI half-width (700): **met**, 800 (so far)." in lines
     assert "HalfCheetah-v5: comparison-only >= the peer: **missed**, 850 against 900." in lines
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in lines
+    # without the survival shift, beside the same config with it
+    table["Walker2d-v5"] = {
+        "true": row(1000, 3),
+        "mix": row(900, 3),
+        "mix+shift0": row(450, 2),
+        "comparison+shift0": row(5, 1),
+    }
+    assert without_shift(table) == [  # type: ignore[arg-type]
+        "Walker2d-v5 mix: without the shift 450 (2 seeds, 0.45x true), with it 900 (3 seeds, 0.90x true).",
+        "Walker2d-v5 comparison: without the shift 5 (1 seed, 0.01x true), with it not recorded.",
+    ]
+    del table["Walker2d-v5"]
     # a miss that two decimals would round up to the bar shows a third
     table["HalfCheetah-v5"]["mix"] = row(896, 3)
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.896x in HalfCheetah-v5." in targets(
