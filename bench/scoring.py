@@ -2,9 +2,11 @@
 
 The learner scores every env step with the stacked reward models of every trained type
 (``RewardSnapshot.predict``): one row per env. This times the stacked net's torch ``predict`` and
-numpy ``predict_few`` on the same rows, alternating in rounds so that both see the same machine,
-and the whole per-step ``JointReward`` call as the agent makes it. Six types, four masks, 3 x 128
-(the defaults), HalfCheetah's 17 + 6 features.
+numpy ``predict_few`` on the same rows, each through the mask-sliced weights (today's) and through
+every unit with the masks multiplied in (as before, ``forward`` and ``_every_unit_numpy``),
+alternating in rounds so that all see the same machine, and the whole per-step ``JointReward``
+call as the agent makes it. Six types, four masks, 3 x 128 (the defaults), HalfCheetah's 17 + 6
+features.
 
 Run:  python -m bench.scoring   (writes bench/results/scoring.md)
 """
@@ -17,6 +19,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +35,23 @@ def per_call_ms(call: Callable[[], object], seconds: float) -> float:
         call()
         calls += 1
     return elapsed / calls * 1e3
+
+
+def _every_unit_numpy(net: Any, features: np.ndarray) -> np.ndarray:
+    """The numpy scoring before the mask-sliced weights: every unit computed, then masked (the
+    first layer once per type, its input being the same for every mask)."""
+    t, m, b = net.n_types, net.n_masks, len(features)
+    hidden = net.n_layers - 1
+    layers = [(getattr(net, f"w{i}").numpy(), getattr(net, f"b{i}").numpy(),
+               getattr(net, f"mask{i}").numpy() if i < hidden else None) for i in range(net.n_layers)]  # fmt: skip
+    (w0, b0, mask0), *rest = layers
+    h = np.maximum(np.matmul(features, w0) + b0, 0.0)
+    h = (h[:, None] * mask0).reshape(t, m * b, -1)
+    for weight, bias, mask in rest:
+        h = np.matmul(h, weight) + bias
+        if mask is not None:
+            h = (np.maximum(h, 0.0).reshape(t, m, b, -1) * mask).reshape(t, m * b, -1)
+    return h.reshape(t, m, b)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -55,10 +75,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     net = TypedRewardNet([MaskedMLP(encoder.dim, RewardNetConfig(seed=i)) for i in range(6)]).eval()
     rng = np.random.default_rng(0)
     features = {b: rng.standard_normal((b, encoder.dim)).astype(np.float32) for b in BATCHES}
-    for x in features.values():  # the two paths are one function
+    for x in features.values():  # the four paths are one function
         with torch.inference_mode():
             expected = net.predict(torch.from_numpy(x)).numpy()
+            every_unit = net.forward(torch.from_numpy(x).expand(net.n_types, net.n_masks, *x.shape)).numpy()
         np.testing.assert_allclose(net.predict_few(x), expected, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(every_unit, expected, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(_every_unit_numpy(net, x), expected, rtol=1e-4, atol=1e-5)
 
     def torch_predict(x: np.ndarray) -> Callable[[], object]:
         def call() -> object:
@@ -67,8 +90,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return call
 
+    def torch_every_unit(x: np.ndarray) -> Callable[[], object]:
+        def call() -> object:
+            with torch.inference_mode():
+                return net.forward(torch.from_numpy(x).expand(net.n_types, net.n_masks, *x.shape)).numpy()
+
+        return call
+
     def numpy_predict(x: np.ndarray) -> Callable[[], object]:
         return lambda: net.predict_few(x)
+
+    def numpy_every_unit(x: np.ndarray) -> Callable[[], object]:
+        return lambda: _every_unit_numpy(net, x)
 
     joint = JointReward(Combination.INVERSE_VARIANCE, gate_power=4.0)
     snapshot = RewardSnapshot(1, net, encoder, tuple(FeedbackType), gates=(0.9, 0.5, 0.3, 0.8, 0.7, 0.2))
@@ -91,20 +124,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     for _ in range(args.rounds):
         for b, x in features.items():
             times.setdefault(f"torch/{b}", []).append(per_call_ms(torch_predict(x), args.seconds))
+            times.setdefault(f"torch_all/{b}", []).append(per_call_ms(torch_every_unit(x), args.seconds))
             times.setdefault(f"numpy/{b}", []).append(per_call_ms(numpy_predict(x), args.seconds))
+            times.setdefault(f"numpy_all/{b}", []).append(per_call_ms(numpy_every_unit(x), args.seconds))
         times.setdefault("joint/torch", []).append(per_call_ms(joint_step(0), args.seconds))
         times.setdefault("joint/numpy", []).append(per_call_ms(joint_step(default_few_rows), args.seconds))
     median = {k: statistics.median(v) for k, v in times.items()}
     lines = [
         "# Per-step reward scoring: torch against numpy",
         "",
-        f"`python -m bench.scoring --rounds {args.rounds} --seconds {args.seconds}` (median over rounds, the two",
-        "paths alternating). Six types x four masks, 3 x 128, 23 features, one torch thread.",
+        f"`python -m bench.scoring --rounds {args.rounds} --seconds {args.seconds}` (median over rounds, the",
+        "paths alternating). Six types x four masks, 3 x 128, 23 features, one torch thread. Sliced: each",
+        "mask's units only (today's); every unit: all computed, then masked (before).",
         "",
-        "| rows | torch `predict` ms | numpy `predict_few` ms | numpy / torch |",
-        "|---|---|---|---|",
+        "| rows | torch sliced ms | torch every unit ms | sliced / every unit | numpy sliced ms | "
+        "numpy every unit ms | sliced / every unit | numpy / torch (sliced) |",
+        "|---|---|---|---|---|---|---|---|",
         *(
-            f"| {b} | {median[f'torch/{b}']:.3f} | {median[f'numpy/{b}']:.3f} | "
+            f"| {b} | {median[f'torch/{b}']:.3f} | {median[f'torch_all/{b}']:.3f} | "
+            f"{median[f'torch/{b}'] / median[f'torch_all/{b}']:.2f} | {median[f'numpy/{b}']:.3f} | "
+            f"{median[f'numpy_all/{b}']:.3f} | {median[f'numpy/{b}'] / median[f'numpy_all/{b}']:.2f} | "
             f"{median[f'numpy/{b}'] / median[f'torch/{b}']:.2f} |"
             for b in BATCHES
         ),

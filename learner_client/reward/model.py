@@ -1,7 +1,8 @@
 """Reward models of (state, action): one MLP per feedback type, each a Masksembles ensemble.
 
 All types live in one module with stacked weights, so scoring a batch of pairs for every type and
-every mask is one batched matmul per layer (the VecEnv wrapper does it at every step). A type's
+every mask is one batched matmul per layer (the VecEnv wrapper does it at every step), over each
+mask's own units only. A type's
 slice of the weights receives gradients only from that type's loss.
 
 Masksembles (Durasov et al., 2021), as in the paper: 4 fixed binary masks over each hidden layer's
@@ -104,8 +105,8 @@ class MaskedMLP(nn.Module):
 
 class TypedRewardNet(nn.Module):
     """Several types' ``MaskedMLP``s stacked into one module for fast scoring: one batched matmul
-    per layer scores a batch of pairs with every type and every mask (built at each publication;
-    not trained).
+    per layer scores a batch of pairs with every type and every mask, through each mask's units
+    only (built at each publication; not trained).
 
     Args:
         models: the trained types' models, all of one shape.
@@ -125,7 +126,8 @@ class TypedRewardNet(nn.Module):
             for i in range(n_layers - 1):
                 self.register_buffer(f"mask{i}", torch.stack([m.masks()[i] for m in models]))  # (T, M, 1, width)
         self.n_layers = n_layers
-        self._numpy_layers: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] | None = None
+        self._sliced: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+        self._numpy_layers: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(T, M, B, d)`` -> ``(T, M, B)``: row ``x[t, m]`` through type ``t``'s mask ``m``.
@@ -142,31 +144,64 @@ class TypedRewardNet(nn.Module):
         return h.view(t, m, b)
 
     def predict(self, features: torch.Tensor) -> torch.Tensor:
-        """Every type's and mask's reward of each row, ``(B, d)`` -> ``(T, M, B)``."""
-        return self.forward(features.expand(self.n_types, self.n_masks, *features.shape))
+        """Every type's and mask's reward of each row, ``(B, d)`` -> ``(T, M, B)``.
+
+        Through the mask-sliced weights (``_sliced_layers``): each mask's units only, so a batch
+        costs about a third of ``forward``'s multiply-adds with the same result."""
+        if self._sliced is None:
+            self._sliced = _sliced_layers(self)
+        h = features
+        for i, (weight, bias) in enumerate(self._sliced):
+            h = torch.matmul(h, weight) + bias  # (B, d) @ (T, M, d, k) broadcasts to (T, M, B, k)
+            if i < self.n_layers - 1:
+                h = torch.relu(h)
+        return h.squeeze(-1)
 
     def predict_few(self, features: np.ndarray) -> np.ndarray:
         """``predict`` in numpy, for the few rows of the agent's per-step scoring: ``(B, d)`` float32
-        -> ``(T, M, B)``. The first layer runs once per type, not per mask (its input is the same
-        for every mask), and numpy's small matmuls cost less than torch's: 0.48-0.73x the time for
-        one to four rows of six types on a quiet machine (``bench/results/scoring.md``). The weights
-        are copied out at the first call: a stacked net is built at a publication and never trained."""
+        -> ``(T, M, B)``. numpy's small matmuls cost less than torch's: 0.48-0.73x the time for one to
+        four rows of six types on a quiet machine (``bench/results/scoring.md``). The weights are
+        copied out at the first call: a stacked net is built at a publication and never trained."""
         if self._numpy_layers is None:
-            self._numpy_layers = [
-                (getattr(self, f"w{i}").numpy().copy(), getattr(self, f"b{i}").numpy().copy(),
-                 getattr(self, f"mask{i}").numpy().copy() if i < self.n_layers - 1 else None)
-                for i in range(self.n_layers)
-            ]  # fmt: skip
-        t, m, b = self.n_types, self.n_masks, len(features)
-        (w0, b0, mask0), *rest = self._numpy_layers
-        assert mask0 is not None  # every net has a hidden layer
-        h = np.maximum(np.matmul(features, w0) + b0, 0.0)  # (T, B, width): the same for every mask
-        h = (h[:, None] * mask0).reshape(t, m * b, -1)
-        for weight, bias, mask in rest:
+            if self._sliced is None:
+                self._sliced = _sliced_layers(self)
+            self._numpy_layers = [(w.numpy().copy(), b.numpy().copy()) for w, b in self._sliced]
+        h = features
+        for i, (weight, bias) in enumerate(self._numpy_layers):
             h = np.matmul(h, weight) + bias
-            if mask is not None:
-                h = (np.maximum(h, 0.0).reshape(t, m, b, -1) * mask).reshape(t, m * b, -1)
-        return h.reshape(t, m, b)
+            if i < self.n_layers - 1:
+                h = np.maximum(h, 0.0)
+        return h[..., 0]
+
+
+def _sliced_layers(net: TypedRewardNet) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per layer, weights ``(T, M, in, out)`` and biases ``(T, M, 1, out)`` of each type and mask
+    cut to the units the mask keeps (~58 % of each hidden layer's, Masksembles' scale 1.8).
+
+    A masked unit's output is zero and so is everything it feeds, so leaving it out gives the same
+    rewards with (0.58)^2 of the hidden-to-hidden work (the agent's step of four rows: 0.44x the time,
+    ``bench/results/scoring.md``). Masks keep a few units more or fewer from type to type: the
+    shorter ones are padded with zero weights and biases, whose units stay at zero through the ReLU.
+    """
+    with torch.no_grad():
+        masks = [getattr(net, f"mask{i}")[:, :, 0, :] for i in range(net.n_layers - 1)]  # (T, M, width)
+        kept = [[[torch.nonzero(mask[t, m]).flatten() for m in range(net.n_masks)] for t in range(net.n_types)]
+                for mask in masks]  # fmt: skip
+        layers = []
+        for i in range(net.n_layers):
+            weight, bias = getattr(net, f"w{i}"), getattr(net, f"b{i}")  # (T, in, out), (T, 1, out)
+            n_in = weight.shape[1] if i == 0 else max(len(k) for row in kept[i - 1] for k in row)
+            n_out = 1 if i == net.n_layers - 1 else max(len(k) for row in kept[i] for k in row)
+            sliced_weight = torch.zeros(net.n_types, net.n_masks, n_in, n_out)
+            sliced_bias = torch.zeros(net.n_types, net.n_masks, 1, n_out)
+            for t in range(net.n_types):
+                for m in range(net.n_masks):
+                    rows = torch.arange(weight.shape[1]) if i == 0 else kept[i - 1][t][m]
+                    cols = torch.zeros(1, dtype=torch.long) if i == net.n_layers - 1 else kept[i][t][m]
+                    sliced_weight[t, m, : len(rows), : len(cols)] = weight[t][rows][:, cols]
+                    sliced_bias[t, m, 0, : len(cols)] = bias[t, 0, cols]
+            layers.append((sliced_weight, sliced_bias))
+        return layers
 
 
 class FeatureEncoder:

@@ -131,6 +131,23 @@ def test_stacked_prediction_equals_each_models_own_output_for_every_mask() -> No
                 assert torch.allclose(stacked[t, m], _by_hand(model, features, m), atol=1e-5)
 
 
+def test_prediction_computes_only_each_masks_units_and_pads_unequal_masks_exactly() -> None:
+    """Masks keep a few units more or fewer from type to type (here 73-75 of 128): the shorter ones
+    are padded with zeros, and every type and mask still scores as its own model does."""
+    models = [MaskedMLP(6, RewardNetConfig(hidden=(128, 128), seed=seed)) for seed in range(6)]
+    kept = [{int(getattr(m, f"mask{i}").sum(dim=-1).max()) for m in models} for i in (0, 1)]
+    assert len(kept[0]) > 1 or len(kept[1]) > 1, "the precondition: types whose masks keep different numbers of units"
+    net = TypedRewardNet(models).eval()
+    features = torch.randn(5, 6, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        stacked = net.predict(features)
+        for t, model in enumerate(models):
+            assert torch.allclose(stacked[t], model(features.expand(model.n_masks, -1, -1)), atol=1e-5)
+    np.testing.assert_allclose(net.predict_few(features.numpy()), stacked.numpy(), rtol=1e-5, atol=1e-6)
+    hidden_to_hidden = net._sliced[1][0]  # type: ignore[index]
+    assert tuple(hidden_to_hidden.shape) == (6, 4, max(kept[0]), max(kept[1])) and max(kept[1]) < 100
+
+
 def test_stacked_forward_sends_row_t_m_through_type_t_mask_m() -> None:
     models = _models(2)
     net = TypedRewardNet(models)
