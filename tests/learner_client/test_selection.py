@@ -385,15 +385,16 @@ def test_prediction_cache_scores_once_per_model_version() -> None:
     cache = PredictionCache()
     before = cache.get(joint_reward, [first])
     assert before is not None
-    snapshot.net.get_buffer("w1").mul_(3.0)  # the same version, changed behind the cache's back
+    tripled = linear_snapshot({R: on_feature([3, 6, 0, 3])})  # the same version, another net
+    joint_reward.publish_with_stats(tripled, np.zeros(1), np.ones(1), 1e15)
     cached = cache.get(joint_reward, [second, first])
     assert cached is not None
     np.testing.assert_array_equal(cached[0][..., 1], before[0][..., 0])  # ``first`` is not scored again
-    scored_now = snapshot.predict(second.segment.observations, second.segment.actions).sum(axis=2)
+    scored_now = tripled.predict(second.segment.observations, second.segment.actions).sum(axis=2)
     np.testing.assert_allclose(cached[0][..., 0], scored_now, rtol=1e-5)  # a new segment is scored by today's net
 
     joint_reward.publish_with_stats(
-        RewardSnapshot(2, snapshot.net, snapshot.encoder, snapshot.trained), np.zeros(1), np.ones(1), 1.0
+        RewardSnapshot(2, tripled.net, tripled.encoder, tripled.trained), np.zeros(1), np.ones(1), 1.0
     )
     fresh = cache.get(joint_reward, [first])
     assert fresh is not None
