@@ -49,7 +49,7 @@ CONFIGS: dict[str, list[str]] = {
     # H9: the mix asked descriptions, the best type alone, only their first 8 items on two seeds of
     # three: its gate stayed low because it was not asked. Each trained type keeps 5 % of the items.
     "mix_floor": ["--types", "all", "--type-floor", "0.05"],
-    # H9: what descriptions alone have is the budget. One answered description trains one item per
+    # H9b: what descriptions alone have is the budget? One answered description trains one item per
     # cluster its segment covers (~20): the chooser's score counts that yield per asked item.
     "mix_yield": ["--types", "all", "--type-yield"],
 }
