@@ -177,7 +177,8 @@ class LearnerConfig:
     (0: none): a type the scores starve keeps enough feedback for its gate to measure it (diagnosis.md H9)."""
     type_yield: bool = False
     """Under type_choice uncertainty, score each type per asked item: times the training items one answered item
-    of it gave so far (a description labels each cluster its segment covers, ~25; off: worse on two seeds, diagnosis.md H9b)."""
+    of it gave so far (a description labels each cluster its segment covers, ~25). Off: worse on two seeds
+    (diagnosis.md H9b)."""
     segment_choice: SegmentChoice = SegmentChoice.DISAGREEMENT
     """Which recorded segments a query asks about."""
     combination: Combination = Combination.INVERSE_VARIANCE
