@@ -52,6 +52,9 @@ CONFIGS: dict[str, list[str]] = {
     # H9b: what descriptions alone have is the budget? One answered description trains one item per
     # cluster its segment covers (~20): the chooser's score counts that yield per asked item.
     "mix_yield": ["--types", "all", "--type-yield"],
+    # H9c: with the budget to descriptions the mix still lost its early phase to corrections and
+    # demonstrations, which validate on their own kind of feedback: H5's gates under today's defaults.
+    "mix_gate_others_h7": ["--types", "all", "--gate-on-others-only"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 
