@@ -2,8 +2,7 @@
 
 All types live in one module with stacked weights, so scoring a batch of pairs for every type and
 every mask is one batched matmul per layer (the VecEnv wrapper does it at every step), over each
-mask's own units only. A type's
-slice of the weights receives gradients only from that type's loss.
+mask's own units only. A type's slice of the weights receives gradients only from that type's loss.
 
 Masksembles (Durasov et al., 2021), as in the paper: 4 fixed binary masks over each hidden layer's
 units, scale 1.8 (each mask keeps about 58 % of the units, masks overlap at random). In training,
