@@ -25,9 +25,9 @@ from protocol import FeedbackType
 
 FEW_ROWS = 4
 """Batches up to this size (the agent's step: one row per env, 4 envs in the HalfCheetah and
-Walker2d recipes) are scored in numpy, larger ones in torch. On a quiet machine numpy wins at every
-size, but with the other core busy (two cells side by side) its OpenBLAS threads contend from 8
-rows and one call takes 4-8 ms (``bench/results/scoring.md``)."""
+Walker2d recipes) are scored in numpy, larger ones in torch. With the other core busy (two cells side
+by side) numpy's OpenBLAS threads contend: the every-unit path took 6-32 ms a call at 8-64 rows, and
+the mask-sliced one 67 ms at 256 rows against torch's 10 (``bench/results/scoring.md``)."""
 
 VARIANCE_FLOOR = 1e-3
 """Smallest standardised variance a type is weighted by: keeps one overconfident model from taking

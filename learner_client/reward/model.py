@@ -158,8 +158,8 @@ class TypedRewardNet(nn.Module):
 
     def predict_few(self, features: np.ndarray) -> np.ndarray:
         """``predict`` in numpy, for the few rows of the agent's per-step scoring: ``(B, d)`` float32
-        -> ``(T, M, B)``. numpy's small matmuls cost less than torch's: 0.48-0.73x the time for one to
-        four rows of six types on a quiet machine (``bench/results/scoring.md``). The weights are
+        -> ``(T, M, B)``. numpy's small matmuls cost less than torch's: 0.45-0.75x the time for one to
+        four rows of six types beside two grid cells (``bench/results/scoring.md``). The weights are
         copied out at the first call: a stacked net is built at a publication and never trained."""
         if self._numpy_layers is None:
             if self._sliced is None:
