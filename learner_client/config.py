@@ -78,6 +78,39 @@ def _show_weights(weights: dict[FeedbackType, float]) -> dict[str, float]:
     return {t.value: w for t, w in weights.items()}
 
 
+@dataclass(frozen=True)
+class TypePhase:
+    """From ``start`` (a fraction of the run's steps) on, only ``types`` are asked (until the next phase)."""
+
+    start: float
+    types: tuple[FeedbackType, ...]
+
+
+def parse_type_phases(text: str) -> tuple[TypePhase, ...]:
+    """``0.3:description;0.8:description,comparison`` as phases, each from its fraction of the run on.
+
+    Raises:
+        ValueError: a part without ``fraction:types``, a fraction outside (0, 1) or not increasing,
+            or an unknown type.
+    """
+    phases: list[TypePhase] = []
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        start, colon, names = part.partition(":")
+        try:
+            fraction = float(start)
+        except ValueError:
+            fraction = math.nan
+        if not colon or not 0 < fraction < 1 or (phases and fraction <= phases[-1].start):
+            raise ValueError(f"expected phases like 0.3:description;0.8:description,comparison with increasing "
+                             f"fractions in (0, 1), got {part!r}")  # fmt: skip
+        phases.append(TypePhase(fraction, parse_feedback_types(names)))
+    return tuple(phases)
+
+
+def _show_type_phases(phases: tuple[TypePhase, ...]) -> str:
+    return ";".join(f"{p.start:g}:{','.join(t.value for t in p.types)}" for p in phases)
+
+
 class RewardSource(StrEnum):
     """What the agent is trained on."""
 
@@ -179,6 +212,12 @@ class LearnerConfig:
     """Under type_choice uncertainty, score each type per asked item: times the training items one answered item
     of it gave so far (a description labels each cluster its segment covers, ~25). Off: worse on two seeds
     (diagnosis.md H9b)."""
+    type_phases: tuple[TypePhase, ...] = field(
+        default=(), metadata=option(parse=parse_type_phases, show=_show_type_phases)
+    )
+    """Which types may be asked from which fraction of the run on, e.g. 0.2:description (descriptions only once a
+    fifth of the steps are taken; before the first phase, all of --types): a schedule of type shares, the bound of
+    what moving the budget between types can give (diagnosis.md H9d). None by default."""
     segment_choice: SegmentChoice = SegmentChoice.DISAGREEMENT
     """Which recorded segments a query asks about."""
     combination: Combination = Combination.INVERSE_VARIANCE

@@ -55,6 +55,10 @@ CONFIGS: dict[str, list[str]] = {
     # H9c: with the budget to descriptions the mix still lost its early phase to corrections and
     # demonstrations, which validate on their own kind of feedback: H5's gates under today's defaults.
     "mix_gate_others_h7": ["--types", "all", "--gate-on-others-only"],
+    # H9d: demonstrations teach fastest early and plateau, descriptions climb longest. The default
+    # mix for the first 20 % of the steps (half the budget), then descriptions only: the bound of
+    # what moving the budget between types can give.
+    "mix_then_description": ["--types", "all", "--type-phases", "0.2:description"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 

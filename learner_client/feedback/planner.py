@@ -12,13 +12,13 @@ import threading
 import time
 import uuid
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.threads import lower_priority
-from learner_client.config import FeedbackSchedule
+from learner_client.config import FeedbackSchedule, TypePhase
 from learner_client.feedback.dispatcher import QueryDispatcher
 from learner_client.feedback.selection import (
     PredictionCache,
@@ -66,6 +66,8 @@ class QueryPlanner:
         seed: for the segment choice.
         yields: training items per answered item, per type, read at each choice (the trainer's
             ``yields``), for a chooser that scores per asked item (None: not counted).
+        phases: which types may be asked from which fraction of the schedule's steps on (none:
+            all of the chooser's types throughout).
     """
 
     def __init__(
@@ -82,10 +84,12 @@ class QueryPlanner:
         already_asked: int = 0,
         seed: int = 0,
         yields: Callable[[], Mapping[FeedbackType, float]] | None = None,
+        phases: Sequence[TypePhase] = (),
     ) -> None:
         self.env_id, self.pool, self.schedule, self.chooser = env_id, pool, schedule, chooser
         self.segment_choice, self.items_per_query, self.max_in_flight = segment_choice, items_per_query, max_in_flight
         self.dispatcher, self.joint_reward, self.yields = dispatcher, joint_reward, yields
+        self.phases = tuple(phases)
         self.asked_per_type: dict[FeedbackType, int] = dict.fromkeys(chooser.types, 0)
         self.planned: deque[PlannedQuery] = deque(maxlen=10_000)
         """The queries sent and their type choices, oldest first, until taken (``take_planned``)."""
@@ -156,17 +160,26 @@ class QueryPlanner:
             return None
         return dict(zip(snapshot.trained, gates.tolist(), strict=True))
 
+    def allowed_types(self, step: int) -> tuple[FeedbackType, ...]:
+        """The types the phase of ``step`` allows (all of the chooser's before the first phase)."""
+        progress = step / self.schedule.total_timesteps
+        current = [p for p in self.phases if p.start <= progress]
+        return current[-1].types if current else self.chooser.types
+
     def plan(self, step: int) -> int:
         """Send queries until the schedule's target for ``step`` is met (or the pool, the
         in-flight limit or the answerers stop it); return how many were sent.
 
         Segments already asked about are not asked again. A type no live answerer serves is not
-        chosen. Under the uncertainty choice, a type never asked goes first; one asked but still
-        without a model (answers in flight, or none labelled, e.g. corrections that found nothing
-        better) comes last, so it cannot take the whole budget.
+        chosen, nor one the current phase (``phases``) leaves out. Under the uncertainty choice, a
+        type never asked goes first; one asked but still without a model (answers in flight, or
+        none labelled, e.g. corrections that found nothing better) comes last, so it cannot take
+        the whole budget.
         """
         target = self.schedule.target(step)
-        available = self.dispatcher.served_types()
+        served = self.dispatcher.served_types()
+        allowed = self.allowed_types(step)
+        available = {t for t in served if t in allowed}
         sent = 0
         while self.asked_items() < target and self.dispatcher.pending() < self.max_in_flight:
             candidates = [c for c in self.pool.snapshot() if c.sequence not in self._asked_segments]
@@ -198,7 +211,7 @@ class QueryPlanner:
             if self.chooser.last is not None:
                 self.planned.append(PlannedQuery(step, len(items), self.chooser.last))
             sent += 1
-        if available:
+        if served:
             self._keep_answerer_status()
         return sent
 

@@ -99,7 +99,7 @@ def validate(config: LearnerConfig) -> None:
     """Check the feedback settings here, with their own message, rather than as a child that exits.
 
     Raises:
-        ValueError: a bad type mix, cost, schedule or query size, a Zenoh configuration that does
+        ValueError: a bad type mix, cost, phase, schedule or query size, a Zenoh configuration that does
             not load, no endpoint to reach answerers by, or a bad ``--answerers`` entry.
     """
     session = session_config(config)
@@ -110,6 +110,10 @@ def validate(config: LearnerConfig) -> None:
     TrustedAnswerers.parse(config.answerers)
     TypeChooser(config.feedback_types, config.type_choice, config.type_mix, config.type_costs, floor=config.type_floor)
     config.schedule_for()
+    for phase in config.type_phases:
+        if not set(phase.types) <= set(config.feedback_types):
+            raise ValueError(f"--type-phases names types this run does not ask for: "
+                             f"{sorted(t.value for t in set(phase.types) - set(config.feedback_types))}")  # fmt: skip
     if not 1 <= config.items_per_query <= MAX_ITEMS:
         raise ValueError(f"items per query must be 1-{MAX_ITEMS} (the protocol's limit), got {config.items_per_query}")
     if not 1 <= config.segment_length <= MAX_SEGMENT_STEPS:
@@ -183,6 +187,7 @@ class _Child:
             already_asked=already,
             seed=config.seed,
             yields=self.trainer.yields if config.type_yield else None,
+            phases=config.type_phases,
         )
         for (feedback_type, _), n in asked_before.items():  # items asked per type, across a resume
             if feedback_type in self.planner.asked_per_type:

@@ -10,7 +10,7 @@ import pytest
 
 from common import settings
 from learner_client.cli import config_from, parser
-from learner_client.config import LearnerConfig, RewardSource, TypeChoice
+from learner_client.config import LearnerConfig, RewardSource, TypeChoice, TypePhase, parse_type_phases
 from protocol import FeedbackType
 
 
@@ -71,8 +71,9 @@ def test_a_bad_config_file_exits_2_naming_the_file_and_key(
 
 
 def test_the_effective_config_reads_back_to_the_same_config(tmp_path: Path) -> None:
-    config = config_from(["--env", "Swimmer-v5", "--types", "comparison", "--type-mix", "comparison=1.5",
-                          "--listen", "tcp/127.0.0.1:9", "--reward-shift", "0", "--no-progress"])  # fmt: skip
+    config = config_from(["--env", "Swimmer-v5", "--types", "comparison,rating", "--type-mix", "comparison=1.5",
+                          "--listen", "tcp/127.0.0.1:9", "--reward-shift", "0", "--no-progress",
+                          "--type-phases", "0.25:rating;0.5:comparison,rating"])  # fmt: skip
     path = tmp_path / "config.toml"
     path.write_text(settings.to_toml(config))
     assert config_from(["--config", str(path)]) == config
@@ -101,3 +102,22 @@ def test_the_labelling_server_has_its_own_world_defaults() -> None:
     config, service, _ = configs_from_args(["--env", "Hopper-v5", "--max-pending", "7"])
     assert (config.world.n_clusters, config.world.n_workers, str(config.world.state_dir)) == (50, 1, "labelling_state")
     assert service.n_threads == 7 and service.answerer_id.startswith("labelling-")
+
+
+def test_type_phases_parse_in_order_and_bad_ones_say_what_is_expected() -> None:
+    assert parse_type_phases("0.2:description; 0.7:description,comparison") == (
+        TypePhase(0.2, (FeedbackType.DESCRIPTION,)),
+        TypePhase(0.7, (FeedbackType.DESCRIPTION, FeedbackType.COMPARISON)),
+    )
+    for text in ("description", "0:rating", "1:rating", "0.5:rating;0.4:comparison", "x:rating", "0.5:ranking"):
+        with pytest.raises(ValueError, match=r"expected phases|known"):
+            parse_type_phases(text)
+
+
+def test_a_phase_naming_a_type_the_run_does_not_ask_for_is_refused() -> None:
+    from learner_client.feedback.process import validate
+
+    config = config_from(["--types", "comparison", "--type-phases", "0.5:description", "--connect", "tcp/a:1"])
+    with pytest.raises(ValueError, match="--type-phases names types this run does not ask for: \\['description'\\]"):
+        validate(config)
+    validate(dataclasses.replace(config, feedback_types=(FeedbackType.COMPARISON, FeedbackType.DESCRIPTION)))

@@ -11,7 +11,7 @@ import numpy as np
 import zenoh
 
 import protocol as p
-from learner_client.config import FeedbackSchedule
+from learner_client.config import FeedbackSchedule, TypePhase
 from learner_client.feedback.dispatcher import QueryDispatcher
 from learner_client.feedback.planner import QueryPlanner
 from learner_client.feedback.records import FeedbackStore
@@ -106,4 +106,43 @@ def test_nothing_is_asked_while_no_answerer_serves_a_type(
         assert store.counts() == {}
     finally:
         dispatcher.close()
+        store.close()
+
+
+def test_a_phase_asks_only_its_types_from_its_fraction_of_the_run_on(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    learner, answerer_session = sessions
+    answerer = ScriptedAnswerer(
+        answerer_session, lambda q, _: p.RatingReply(q.query_id, "scripted", ratings=(5,) * len(q.segments))
+    )
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    dispatcher = QueryDispatcher(learner, "Hopper-v5", store, Answers(), config=FAST)
+    pool = SegmentPool(holdout_every=0)
+    for seed in range(16):
+        pool.add(recorded(seed))
+    types = (p.FeedbackType.RATING, p.FeedbackType.COMPARISON)
+    planner = QueryPlanner(
+        "Hopper-v5",
+        pool,
+        FeedbackSchedule(budget=16, total_timesteps=1000, initial_fraction=0.5),
+        TypeChooser(types, TypeChoice.ROUND_ROBIN),
+        SegmentChoice.RANDOM,
+        items_per_query=4,
+        max_in_flight=8,
+        dispatcher=dispatcher,
+        joint_reward=JointReward(),
+        phases=(TypePhase(0.5, (p.FeedbackType.COMPARISON,)), TypePhase(0.8, types)),
+    )
+    try:
+        comparisons = (p.FeedbackType.COMPARISON,)
+        assert [planner.allowed_types(s) for s in (0, 499, 500, 799, 800)] == [types, types, *[comparisons] * 2, types]
+        wait_until(lambda: p.FeedbackType.RATING in dispatcher.served_types())
+        assert planner.plan(step=0) == 2  # before the first phase: ratings, the one type served
+        assert planner.plan(step=600) == 0  # comparisons only now, and nobody serves them
+        assert planner.plan(step=900) == 2  # both again: ratings up to the schedule's 15 by then (4 + 3)
+        assert planner.asked_per_type == {p.FeedbackType.RATING: 15, p.FeedbackType.COMPARISON: 0}
+    finally:
+        dispatcher.close()
+        answerer.close()
         store.close()
