@@ -230,6 +230,12 @@ class LearnerConfig:
     best one for the first 150k steps, diagnosis.md H7)."""
     gate_on_own_items: bool = field(default=True, metadata=option(negate="--gate-on-others-only"))
     """Count a type's own held-out items in its gate (off: it is judged by the other types' feedback only)."""
+    gate_types: tuple[FeedbackType, ...] = field(
+        default=tuple(FeedbackType), metadata=option(parse=parse_feedback_types, show=feedback_type_names)
+    )
+    """The types whose items the gates are measured on, or all. Demonstrations and corrections set an expert's
+    behaviour against the agent's; the other four types' items are about the agent's own segments (diagnosis.md
+    H9e)."""
     reward_shift: float = REWARD_SHIFT
     """Added to the standardised joint reward, then clipped at 0 (0: off); keeps being alive worth something."""
     segment_length: int = 50

@@ -59,6 +59,10 @@ CONFIGS: dict[str, list[str]] = {
     # mix for the first 20 % of the steps (half the budget), then descriptions only: the bound of
     # what moving the budget between types can give.
     "mix_then_description": ["--types", "all", "--type-phases", "0.2:description"],
+    # H9e: demonstrations and corrections validate on expert-against-agent items (their own and each
+    # other's) while ranking the agent's own segments backwards early on (H3, H4, H9b): measure every
+    # gate on the four types whose items are about the agent's own segments.
+    "mix_gate_agent": ["--types", "all", "--gate-types", "rating,comparison,description,descriptive_preference"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 

@@ -146,7 +146,10 @@ class _Child:
             reference=self.pool.recent_pairs,
             random_rollout=random_rollout_from(config.env_id, seed=config.seed),
             config=TrainerConfig(
-                round_seconds=config.reward_round_s, seed=config.seed, gate_on_own_items=config.gate_on_own_items
+                round_seconds=config.reward_round_s,
+                seed=config.seed,
+                gate_on_own_items=config.gate_on_own_items,
+                gate_types=config.gate_types,
             ),
         )
         for answered in self.store.answers():  # a resumed run learns from what it was told before

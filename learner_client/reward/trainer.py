@@ -55,6 +55,8 @@ class TrainerConfig:
     """Every n-th item of a type is held out for early stopping (once it has 2n items)."""
     gate_on_own_items: bool = True
     """Whether a type's validation gate also counts its own held-out items (``validation_quality``)."""
+    gate_types: tuple[FeedbackType, ...] = tuple(FeedbackType)
+    """The types whose items the gates are measured on (``validation_quality``'s ``on``)."""
     seed: int = 0
 
 
@@ -228,7 +230,7 @@ class RewardTrainer:
         datasets = {t: d.arrays() for t, d in self.datasets.items() if len(d)}
         held_out = {t: self._holdout(len(a["y"])) for t, a in datasets.items()}
         return validation_quality(stacked, trained, datasets, held_out, self.encoder.mean, self.encoder.std,
-                                  own_items=self.config.gate_on_own_items)  # fmt: skip
+                                  own_items=self.config.gate_on_own_items, on=self.config.gate_types)  # fmt: skip
 
     def _holdout(self, n: int) -> np.ndarray:
         """Which of a type's ``n`` items its model does not train on: every ``validation_every``-th,

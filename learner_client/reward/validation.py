@@ -16,7 +16,7 @@ is ``max(quality, 0)``: a model that orders the feedback no better than chance g
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 
 import numpy as np
 import torch
@@ -80,6 +80,7 @@ def validation_quality(
     mean: np.ndarray,
     std: np.ndarray,
     own_items: bool = True,
+    on: Collection[FeedbackType] | None = None,
 ) -> dict[FeedbackType, float | None]:
     """Each trained type's mean agreement over the datasets it can be tested on (None: none).
 
@@ -92,9 +93,14 @@ def validation_quality(
             the other types' feedback only: on HalfCheetah the demonstration model passed its own
             items (expert over random) at 0.84 while it ranked the agent's segments backwards
             (``diagnosis.md``, H3 and H4).
+        on: the types whose items test the models (None: all). A model that orders the agent's
+            own segments well can still rank an expert's below them, off the data it learnt from;
+            only the former is what the agent learns from (``diagnosis.md``, H9e).
     """
     scores: dict[FeedbackType, list[float]] = {t: [] for t in trained}
     for data_type, arrays in datasets.items():
+        if on is not None and data_type not in on:
+            continue
         rows = latest_rows(arrays["w1"])
         if len(rows) == 0:
             continue

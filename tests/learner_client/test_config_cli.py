@@ -73,7 +73,7 @@ def test_a_bad_config_file_exits_2_naming_the_file_and_key(
 def test_the_effective_config_reads_back_to_the_same_config(tmp_path: Path) -> None:
     config = config_from(["--env", "Swimmer-v5", "--types", "comparison,rating", "--type-mix", "comparison=1.5",
                           "--listen", "tcp/127.0.0.1:9", "--reward-shift", "0", "--no-progress",
-                          "--type-phases", "0.25:rating;0.5:comparison,rating"])  # fmt: skip
+                          "--type-phases", "0.25:rating;0.5:comparison,rating", "--gate-types", "rating"])  # fmt: skip
     path = tmp_path / "config.toml"
     path.write_text(settings.to_toml(config))
     assert config_from(["--config", str(path)]) == config

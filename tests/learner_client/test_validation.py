@@ -81,3 +81,20 @@ def test_a_model_can_be_judged_by_the_other_types_feedback_only() -> None:
     others_only = validation_quality(net, (D,), datasets, held_out, zero, one, own_items=False)
     assert with_own[D] == 0.0 and others_only[D] == -1.0
     assert gates(others_only, (D,)).tolist() == [1.0]  # nothing validates: all alike (gates' fallback)
+
+
+def test_the_gates_can_be_measured_on_some_types_items_only() -> None:
+    """H9e: judged on the agent's own segments only (comparisons here), a model that orders the
+    demonstrations' expert-against-agent items right but the agent's segments wrong is wrong."""
+    net = TypedRewardNet([linear_model(np.array([[1.0, 0.0]] * 4))] * 2).eval()  # two types, both value feature 0
+    rng = np.random.default_rng(1)
+    x1, x2 = rng.normal(size=(20, 1, 2)), rng.normal(size=(20, 1, 2))
+    right = {"x1": x1, "w1": np.ones((20, 1)), "x2": x2, "w2": np.ones((20, 1)),
+             "y": (x1[:, 0, 0] > x2[:, 0, 0]).astype(np.float64)}  # fmt: skip
+    wrong = {**right, "y": 1.0 - right["y"]}
+    datasets, held_out = {D: right, C: wrong}, {D: np.ones(20, dtype=bool), C: np.ones(20, dtype=bool)}
+    zero, one = np.zeros(2), np.ones(2)
+    everything = validation_quality(net, (D, C), datasets, held_out, zero, one)
+    agent_only = validation_quality(net, (D, C), datasets, held_out, zero, one, on=(C, R))
+    assert everything == {D: 0.0, C: 0.0} and agent_only == {D: -1.0, C: -1.0}
+    assert validation_quality(net, (D, C), datasets, held_out, zero, one, on=(R,)) == {D: None, C: None}
