@@ -28,19 +28,28 @@ def recorded(seed: int) -> RecordedSegment:
     return RecordedSegment(segment, np.zeros(5), episode_step=0)
 
 
+def pool_of(n: int) -> SegmentPool:
+    """A pool of ``n`` recorded segments, none held out."""
+    pool = SegmentPool(holdout_every=0)
+    for seed in range(n):
+        pool.add(recorded(seed))
+    return pool
+
+
+def top_rating_answerer(session: zenoh.Session) -> ScriptedAnswerer:
+    """Serves ratings only, rating every segment 5."""
+    return ScriptedAnswerer(session, lambda q, _: p.RatingReply(q.query_id, "scripted", ratings=(5,) * len(q.segments)))
+
+
 def test_only_served_types_and_never_the_same_segment_twice(
     sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
 ) -> None:
     learner, answerer_session = sessions
-    answerer = ScriptedAnswerer(
-        answerer_session, lambda q, _: p.RatingReply(q.query_id, "scripted", ratings=(5,) * len(q.segments))
-    )
+    answerer = top_rating_answerer(answerer_session)
     store = FeedbackStore(tmp_path / "f.sqlite")
     answers = Answers()
     dispatcher = QueryDispatcher(learner, "Hopper-v5", store, answers, config=FAST)
-    pool = SegmentPool(holdout_every=0)
-    for seed in range(12):
-        pool.add(recorded(seed))
+    pool = pool_of(12)
     planner = QueryPlanner(
         "Hopper-v5",
         pool,
@@ -113,14 +122,10 @@ def test_a_phase_asks_only_its_types_from_its_fraction_of_the_run_on(
     sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
 ) -> None:
     learner, answerer_session = sessions
-    answerer = ScriptedAnswerer(
-        answerer_session, lambda q, _: p.RatingReply(q.query_id, "scripted", ratings=(5,) * len(q.segments))
-    )
+    answerer = top_rating_answerer(answerer_session)
     store = FeedbackStore(tmp_path / "f.sqlite")
     dispatcher = QueryDispatcher(learner, "Hopper-v5", store, Answers(), config=FAST)
-    pool = SegmentPool(holdout_every=0)
-    for seed in range(16):
-        pool.add(recorded(seed))
+    pool = pool_of(16)
     types = (p.FeedbackType.RATING, p.FeedbackType.COMPARISON)
     planner = QueryPlanner(
         "Hopper-v5",
