@@ -96,10 +96,9 @@ def summary_text(env_id: str, learned: RunSummary, true: RunSummary | None, refe
         lines.append(f"  {name:<{width}} {shown}  ({source})")
     if true is not None and learned.final_return is not None and true.final_return:
         return_ratio = learned.final_return / true.final_return
-        speed_ratio = learned.steps_per_s / true.steps_per_s if true.steps_per_s else float("nan")
-        lines.append(
-            f"\nlearned-reward return / true-reward return: {return_ratio:.2f}; steps/s ratio: {speed_ratio:.2f}"
-        )
+        speed_ratio = (f"{learned.steps_per_s / true.steps_per_s:.2f}" if learned.steps_per_s and true.steps_per_s
+                       else "n/a (a run had already finished here: remove its directory to time it again)")  # fmt: skip
+        lines.append(f"\nlearned-reward return / true-reward return: {return_ratio:.2f}; steps/s ratio: {speed_ratio}")
         if return_ratio < 0.5:
             lines.append("the learned reward taught less than half of what the true reward did in this run: see the "
                          "per-type correlations and validation qualities above, and "

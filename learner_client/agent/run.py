@@ -86,9 +86,11 @@ class RunSummary:
     """Queries still unanswered at the end (they stay pending in the query log; a resumed run asks them again)."""
 
     def describe(self) -> str:
+        timing = (f"in {self.wall_s:.0f} s ({self.steps_per_s:,.0f} steps/s)" if self.steps_per_s > 0
+                  else "(already trained: nothing left to time)")  # fmt: skip
         lines = [
-            f"{self.env_id} {self.algorithm.upper()} on the {self.reward} reward: {self.timesteps:,} steps in "
-            f"{self.wall_s:.0f} s ({self.steps_per_s:,.0f} steps/s), final true return "
+            f"{self.env_id} {self.algorithm.upper()} on the {self.reward} reward: {self.timesteps:,} steps {timing}, "
+            "final true return "
             + (f"{self.final_return:.1f}" if self.final_return is not None else "n/a (no finished episode)"),
         ]
         if self.reward == RewardSource.LEARNED:

@@ -59,3 +59,11 @@ def test_without_a_record_random_actions_are_played(tmp_path: Path) -> None:
     references = reference_returns("Hopper-v5", tmp_path, episodes=2)  # no experts there, no record
     assert references.expert is None and references.expert_source == "no expert"
     assert references.random is not None and references.random_source == "2 episodes, played now"
+
+
+def test_a_run_resumed_already_finished_says_so_instead_of_a_speed() -> None:
+    references = ReferenceReturns(3842.06, "3 experts' mean", -2.5, "30 episodes")
+    text = summary_text("Walker2d-v5", summary("learned", 812.34, 0.0), summary("true", 1530.1, 400.0), references)
+    assert "60,000 steps (already trained: nothing left to time), final true return 812.3" in text
+    assert "steps/s ratio: n/a (a run had already finished here: remove its directory to time it again)" in text
+    assert "nan" not in text
