@@ -8,6 +8,7 @@ may instead change the cell's oracle: ``comparison+noties`` asks an oracle that 
 from __future__ import annotations
 
 from protocol import FeedbackType
+from protocol.kinds import ACTING_TYPES
 
 BEFORE_H7 = ["--gate-power", "1", "--schedule", "uniform"]
 """The learner's defaults until H7 (``diagnosis.md``): the diagnosis configs below ran with them,
@@ -62,7 +63,7 @@ CONFIGS: dict[str, list[str]] = {
     # H9e: demonstrations and corrections validate on expert-against-agent items (their own and each
     # other's) while ranking the agent's own segments backwards early on (H3, H4, H9b): measure every
     # gate on the four types whose items are about the agent's own segments.
-    "mix_gate_agent": ["--types", "all", "--gate-types", "rating,comparison,description,descriptive_preference"],
+    "mix_gate_agent": ["--types", "all", "--gate-types", ",".join(t for t in FeedbackType if t not in ACTING_TYPES)],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 

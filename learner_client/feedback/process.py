@@ -111,9 +111,8 @@ def validate(config: LearnerConfig) -> None:
     TypeChooser(config.feedback_types, config.type_choice, config.type_mix, config.type_costs, floor=config.type_floor)
     config.schedule_for()
     for phase in config.type_phases:
-        if not set(phase.types) <= set(config.feedback_types):
-            raise ValueError(f"--type-phases names types this run does not ask for: "
-                             f"{sorted(t.value for t in set(phase.types) - set(config.feedback_types))}")  # fmt: skip
+        if unasked := set(phase.types) - set(config.feedback_types):
+            raise ValueError(f"--type-phases names types this run does not ask for: {sorted(t.value for t in unasked)}")
     if not 1 <= config.items_per_query <= MAX_ITEMS:
         raise ValueError(f"items per query must be 1-{MAX_ITEMS} (the protocol's limit), got {config.items_per_query}")
     if not 1 <= config.segment_length <= MAX_SEGMENT_STEPS:

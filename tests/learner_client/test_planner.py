@@ -41,6 +41,18 @@ def top_rating_answerer(session: zenoh.Session) -> ScriptedAnswerer:
     return ScriptedAnswerer(session, lambda q, _: p.RatingReply(q.query_id, "scripted", ratings=(5,) * len(q.segments)))
 
 
+def random_segment_planner(
+    pool: SegmentPool,
+    schedule: FeedbackSchedule,
+    chooser: TypeChooser,
+    dispatcher: QueryDispatcher,
+    phases: tuple[TypePhase, ...] = (),
+) -> QueryPlanner:
+    """A planner for Hopper-v5 asking about random segments, 4 items a query, at most 8 in flight."""
+    return QueryPlanner("Hopper-v5", pool, schedule, chooser, SegmentChoice.RANDOM, items_per_query=4, max_in_flight=8,
+                        dispatcher=dispatcher, joint_reward=JointReward(), phases=phases)  # fmt: skip
+
+
 def test_only_served_types_and_never_the_same_segment_twice(
     sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
 ) -> None:
@@ -50,16 +62,11 @@ def test_only_served_types_and_never_the_same_segment_twice(
     answers = Answers()
     dispatcher = QueryDispatcher(learner, "Hopper-v5", store, answers, config=FAST)
     pool = pool_of(12)
-    planner = QueryPlanner(
-        "Hopper-v5",
+    planner = random_segment_planner(
         pool,
         FeedbackSchedule(budget=40, total_timesteps=1000, initial_fraction=1.0),
         TypeChooser(tuple(p.FeedbackType), TypeChoice.UNCERTAINTY),  # all six asked for, one served
-        SegmentChoice.RANDOM,
-        items_per_query=4,
-        max_in_flight=8,
-        dispatcher=dispatcher,
-        joint_reward=JointReward(),
+        dispatcher,
     )
     try:
         wait_until(lambda: p.FeedbackType.RATING in dispatcher.served_types())
@@ -94,19 +101,12 @@ def test_nothing_is_asked_while_no_answerer_serves_a_type(
     learner, _ = sessions
     store = FeedbackStore(tmp_path / "f.sqlite")
     dispatcher = QueryDispatcher(learner, "Hopper-v5", store, Answers(), config=FAST)
-    pool = SegmentPool(holdout_every=0)
-    for seed in range(8):
-        pool.add(recorded(seed))
-    planner = QueryPlanner(
-        "Hopper-v5",
+    pool = pool_of(8)
+    planner = random_segment_planner(
         pool,
         FeedbackSchedule(budget=8, total_timesteps=1000, initial_fraction=1.0),
         TypeChooser((p.FeedbackType.RATING,), TypeChoice.ROUND_ROBIN),
-        SegmentChoice.RANDOM,
-        items_per_query=4,
-        max_in_flight=8,
-        dispatcher=dispatcher,
-        joint_reward=JointReward(),
+        dispatcher,
     )
     try:
         started = time.monotonic()
@@ -127,16 +127,11 @@ def test_a_phase_asks_only_its_types_from_its_fraction_of_the_run_on(
     dispatcher = QueryDispatcher(learner, "Hopper-v5", store, Answers(), config=FAST)
     pool = pool_of(16)
     types = (p.FeedbackType.RATING, p.FeedbackType.COMPARISON)
-    planner = QueryPlanner(
-        "Hopper-v5",
+    planner = random_segment_planner(
         pool,
         FeedbackSchedule(budget=16, total_timesteps=1000, initial_fraction=0.5),
         TypeChooser(types, TypeChoice.ROUND_ROBIN),
-        SegmentChoice.RANDOM,
-        items_per_query=4,
-        max_in_flight=8,
-        dispatcher=dispatcher,
-        joint_reward=JointReward(),
+        dispatcher,
         phases=(TypePhase(0.5, (p.FeedbackType.COMPARISON,)), TypePhase(0.8, types)),
     )
     try:
