@@ -151,6 +151,9 @@ PAIR_TYPES: tuple[FeedbackType, ...] = pair_types()
 """Types whose items are pairs of segments."""
 ACTING_TYPES: tuple[FeedbackType, ...] = acting_types()
 """Types answered with behaviour: the oracle needs experts, a person needs behaviours to choose or a drive."""
+AGENT_SEGMENT_TYPES: tuple[FeedbackType, ...] = tuple(t for t in FeedbackType if t not in ACTING_TYPES)
+"""Types whose items are about the asker's own segments only (an acting type's set an answerer's behaviour
+against them)."""
 
 
 def parse_feedback_types(text: str) -> tuple[FeedbackType, ...]:

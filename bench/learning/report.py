@@ -112,7 +112,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, An
         returns = [r["eval_return_mean"] for r in group]
         iqm, low, high = iqm_with_interval(returns)
         table[env][config] = {
-            "seeds": sorted(r["seed"] for r in group),
+            "seeds": sorted({r["seed"] for r in group}),
+            "runs": len(group),  # more than the seeds where a seed was run again (the IQM counts every run)
             "returns": returns,
             "iqm": iqm,
             "ci": (low, high),
@@ -167,19 +168,21 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         if refs:
             lines.append(f"References: shipped experts {refs['expert']:.0f}, random actions {refs['random']:.0f}.")
             lines.append("")
-        lines.append("| config | seeds | steps | IQM return [95 % CI] | / true | steps/s (/ true) | r seg. | items |")
+        header = "| config | seeds (runs) | steps | IQM return [95 % CI] | / true | steps/s (/ true) | r seg. | items |"
+        lines.append(header)
         lines.append("|---|---|---|---|---|---|---|---|")
         for config, row in configs.items():
             ratio = f"{row['iqm'] / true['iqm']:.2f}" if true and true["iqm"] > 0 else "-"
             speed = f"{row['steps_per_s']:.0f}"
             if row["speed_ratios"] and config != "true":
-                speed += f" ({np.mean(row['speed_ratios']):.2f}, {len(row['speed_ratios'])} of {len(row['seeds'])})"
+                speed += f" ({np.mean(row['speed_ratios']):.2f}, {len(row['speed_ratios'])} of {row['runs']})"
             corr = f"{row['segment_corr']:.2f}" if row["segment_corr"] is not None else "-"
             items = ", ".join(f"{SHORT.get(k, k)} {v:.0f}" for k, v in row["items"].items() if v) or "-"
             low, high = row["ci"]
+            runs = f" ({row['runs']})" if row["runs"] != len(row["seeds"]) else ""
             lines.append(
-                f"| {config} | {len(row['seeds'])} | {row['timesteps']:,} | {row['iqm']:.0f} [{low:.0f}, {high:.0f}] "
-                f"| {ratio} | {speed} | {corr} | {items} |"
+                f"| {config} | {len(row['seeds'])}{runs} | {row['timesteps']:,} "
+                f"| {row['iqm']:.0f} [{low:.0f}, {high:.0f}] | {ratio} | {speed} | {corr} | {items} |"
             )
         cpu = [f"{config} {_cpu_text(row['cpu_per_kstep'])}" for config, row in configs.items() if row["cpu_per_kstep"]]
         if cpu:

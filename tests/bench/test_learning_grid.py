@@ -148,9 +148,13 @@ def test_the_report_gives_iqm_intervals_ratios_and_a_figure(tmp_path: Path) -> N
         r["cpu_s"] = {"agent": agent, "feedback": 1.0, "training": 0.5, "planning": 0.25} if r["config"] == "mix" \
             else {"agent": agent}  # fmt: skip
     rows[-1]["resumed"] = True  # its counts cover its last attempt only: left out
+    rerun = {**record("comparison", 0, 30.0), "key": "HalfCheetah-v5/comparison/seed0/run2"}
+    reruns = [record("comparison", 0, 10.0), rerun]
+    rows += [{**r, "sitting": "alone"} for r in reruns]
     results.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"torn')
     assert report([str(results)]) == 0
     table = results.with_suffix(".md").read_text()
+    assert "| comparison | 1 (2) | 2,000 | 20 [" in table  # a seed run twice: the IQM counts both runs
     assert "| mix | 3 | 2,000 | 100 [" in table and "| 0.50 | 80 (0.80, 2 of 3) | 0.50 | cmp 10 |" in table
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.50x in HalfCheetah-v5." in table
     assert "(of 2 with a true-reward cell in the same sitting): **met**, the slowest 0.80x" in table

@@ -369,7 +369,7 @@ def answered_corrections(segments: list[Segment], prefix: str) -> list[tuple[Que
 def test_a_type_trained_on_wrong_answers_is_gated_out_and_the_joint_reward_stays_right() -> None:
     joint = JointReward(Combination.INVERSE_VARIANCE)
     types = (FeedbackType.RATING, FeedbackType.COMPARISON, FeedbackType.CORRECTION)
-    trainer = make_trainer(types, joint, round_seconds=3.0)
+    trainer = make_trainer(types, joint, round_seconds=3.0, gate_types=tuple(FeedbackType))
     answered = (
         inverted_ratings(synthetic_segments(160, seed=1), "r")
         + answered_comparisons(synthetic_segments(320, seed=2), "c")
@@ -395,3 +395,40 @@ def test_a_type_trained_on_wrong_answers_is_gated_out_and_the_joint_reward_stays
     ungated = joint(observations, actions, update=False)
     assert np.corrcoef(gated, truth)[0, 1] > np.corrcoef(ungated, truth)[0, 1]
     assert np.corrcoef(gated, truth)[0, 1] > 0.5
+
+
+def corrections_for_the_worse(segments: list[Segment], prefix: str) -> list[tuple[Query, Reply]]:
+    """Each segment "corrected" by a copy of itself moved against the true reward: the items of a
+    correction model that ranks the agent's segments backwards, which still orders them as it learnt."""
+    worse = TRUE_WEIGHTS / np.linalg.norm(TRUE_WEIGHTS)
+    answered: list[tuple[Query, Reply]] = []
+    for i in range(0, len(segments), 8):
+        chunk = tuple(segments[i : i + 8])
+        moved = tuple(Correction(Segment(s.observations - worse, s.actions, s.start)) for s in chunk)
+        answered.append((CorrectionQuery(f"{prefix}-{i}", ENV, chunk), CorrectionReply(f"{prefix}-{i}", "a1", moved)))
+    return answered
+
+
+def test_by_default_only_the_items_about_the_agents_own_segments_judge_the_models() -> None:
+    """A correction's items set other behaviour against the agent's: judged by its own items a model
+    trained on them looks right; the comparisons of the agent's segments expose it."""
+    types = (FeedbackType.COMPARISON, FeedbackType.CORRECTION)
+    answered = answered_comparisons(synthetic_segments(320, seed=2), "c") + corrections_for_the_worse(
+        synthetic_segments(320, seed=3), "x"
+    )
+    quality = {}
+    for label, config in (("default", {}), ("every type", {"gate_types": tuple(FeedbackType)})):
+        trainer = make_trainer(types, round_seconds=3.0, **config)
+        for query, reply in answered:
+            trainer.add(query, reply)
+        quality[label] = trainer.train_round().quality[FeedbackType.CORRECTION]
+    assert quality["default"] is not None and quality["default"] < -0.2  # measured -0.42 to -0.52
+    assert quality["every type"] is not None and quality["every type"] > quality["default"] + 0.5  # 0.28-0.34
+
+
+def test_a_run_asking_none_of_the_gate_types_measures_the_gates_on_every_types_items() -> None:
+    trainer = make_trainer((FeedbackType.CORRECTION,), round_seconds=2.0)
+    for query, reply in corrections_for_the_worse(synthetic_segments(320, seed=3), "x"):
+        trainer.add(query, reply)
+    quality = trainer.train_round().quality[FeedbackType.CORRECTION]
+    assert quality is not None and quality > 0.5  # judged by its own held-out items, not left untested
