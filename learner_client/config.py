@@ -11,7 +11,7 @@ from pathlib import Path
 
 from common.settings import option
 from protocol import FeedbackType
-from protocol.kinds import AGENT_SEGMENT_TYPES, feedback_type_names, parse_feedback_types
+from protocol.kinds import feedback_type_names, parse_feedback_types
 
 REWARD_SHIFT = 2.0
 """Added to the joint reward (in standardised units), which is then clipped at 0, so that it is
@@ -231,13 +231,12 @@ class LearnerConfig:
     gate_on_own_items: bool = field(default=True, metadata=option(negate="--gate-on-others-only"))
     """Count a type's own held-out items in its gate (off: it is judged by the other types' feedback only)."""
     gate_types: tuple[FeedbackType, ...] = field(
-        default=AGENT_SEGMENT_TYPES, metadata=option(parse=parse_feedback_types, show=feedback_type_names)
+        default=tuple(FeedbackType), metadata=option(parse=parse_feedback_types, show=feedback_type_names)
     )
-    """The types whose items the gates are measured on, or all (as until H9f). The default: the four whose items are
-    about the agent's own segments; demonstrations and corrections set an expert's behaviour against the agent's,
-    which a model can order right while it ranks the agent backwards. At 500k: better on all three HalfCheetah-v5
-    seeds (IQM 4,582 against 4,369), no worse on Walker2d-v5 over two runs a seed (986 against 956; diagnosis.md
-    H9e-H9f). A run that asks none of them measures the gates on every type's items."""
+    """The types whose items the gates are measured on, or all. Demonstrations and corrections set an expert's
+    behaviour against the agent's; the other four types' items are about the agent's own segments (diagnosis.md
+    H9e-H9f: better final policies on HalfCheetah-v5 at 500k, lower training returns late in the run, so not the
+    default). A run that asks none of them measures the gates on every type's items."""
     reward_shift: float = REWARD_SHIFT
     """Added to the standardised joint reward, then clipped at 0 (0: off); keeps being alive worth something."""
     segment_length: int = 50

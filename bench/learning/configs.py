@@ -10,22 +10,17 @@ from __future__ import annotations
 from protocol import FeedbackType
 from protocol.kinds import AGENT_SEGMENT_TYPES
 
-BEFORE_H9F = ["--gate-types", "all"]
-"""The learner's gates until H9f (``diagnosis.md``): measured on every type's items. The configs that ran
-with them pin them, so that their commands still reproduce what they measured."""
-BEFORE_H7 = ["--gate-power", "1", "--schedule", "uniform", *BEFORE_H9F]
-"""The learner's defaults until H7: the diagnosis configs H0-H6 ran with them."""
+BEFORE_H7 = ["--gate-power", "1", "--schedule", "uniform"]
+"""The learner's defaults until H7 (``diagnosis.md``): the diagnosis configs below ran with them,
+and pin them so that their commands still reproduce what they measured."""
 
 CONFIGS: dict[str, list[str]] = {
     "true": ["--reward", "true"],
     **{t.value: ["--types", t.value] for t in FeedbackType},
-    # The learner's defaults: uncertainty type choice, inverse variance, gates to the power 4 measured
-    # on the items about the agent's own segments, a front-loaded schedule.
+    # The learner's defaults: uncertainty type choice, inverse variance, gates to the power 4, a
+    # front-loaded schedule.
     "mix": ["--types", "all"],
     "mix_mean": ["--types", "all", "--combination", "mean"],
-    # The same until H9f: the cells of the grid before it.
-    "mix_before_h9f": ["--types", "all", *BEFORE_H9F],
-    "mix_mean_before_h9f": ["--types", "all", "--combination", "mean", *BEFORE_H9F],
     # The diagnosis (H0-H7), each on the defaults of its time.
     "mix_before_h7": ["--types", "all", *BEFORE_H7],
     "mix_round_robin": ["--types", "all", "--type-choice", "round_robin", *BEFORE_H7],
@@ -47,27 +42,27 @@ CONFIGS: dict[str, list[str]] = {
         *BEFORE_H7,
     ],
     # H6: the early phase, when no type's model ranks the agent yet: front-load the budget.
-    "mix_decreasing": ["--types", "all", "--gate-power", "1", "--schedule", "decreasing", *BEFORE_H9F],
+    "mix_decreasing": ["--types", "all", "--gate-power", "1", "--schedule", "decreasing"],
     # H7: every failing early phase had one type validated far above the rest (demonstrations, ~0.8):
     # give the best-validated types most of the say. With the front-loaded schedule: today's default.
-    "mix_gate4": ["--types", "all", "--gate-power", "4", "--schedule", "uniform", *BEFORE_H9F],
-    "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing", *BEFORE_H9F],
+    "mix_gate4": ["--types", "all", "--gate-power", "4", "--schedule", "uniform"],
+    "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing"],
     # H9: the mix asked descriptions, the best type alone, only their first 8 items on two seeds of
     # three: its gate stayed low because it was not asked. Each trained type keeps 5 % of the items.
-    "mix_floor": ["--types", "all", "--type-floor", "0.05", *BEFORE_H9F],
+    "mix_floor": ["--types", "all", "--type-floor", "0.05"],
     # H9b: what descriptions alone have is the budget? One answered description trains one item per
     # cluster its segment covers (~20): the chooser's score counts that yield per asked item.
-    "mix_yield": ["--types", "all", "--type-yield", *BEFORE_H9F],
+    "mix_yield": ["--types", "all", "--type-yield"],
     # H9c: with the budget to descriptions the mix still lost its early phase to corrections and
     # demonstrations, which validate on their own kind of feedback: H5's gates under today's defaults.
-    "mix_gate_others_h7": ["--types", "all", "--gate-on-others-only", *BEFORE_H9F],
+    "mix_gate_others_h7": ["--types", "all", "--gate-on-others-only"],
     # H9d: demonstrations teach fastest early and plateau, descriptions climb longest. The default
     # mix for the first 20 % of the steps (half the budget), then descriptions only: the bound of
     # what moving the budget between types can give.
-    "mix_then_description": ["--types", "all", "--type-phases", "0.2:description", *BEFORE_H9F],
+    "mix_then_description": ["--types", "all", "--type-phases", "0.2:description"],
     # H9e: demonstrations and corrections validate on expert-against-agent items (their own and each
     # other's) while ranking the agent's own segments backwards early on (H3, H4, H9b): measure every
-    # gate on the four types whose items are about the agent's own segments. Today's default (H9f).
+    # gate on the four types whose items are about the agent's own segments.
     "mix_gate_agent": ["--types", "all", "--gate-types", ",".join(AGENT_SEGMENT_TYPES)],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""

@@ -37,6 +37,7 @@ from protocol import (
     Segment,
     SimState,
 )
+from protocol.kinds import AGENT_SEGMENT_TYPES
 
 ENV = "Hopper-v5"
 OBS_DIM, ACT_DIM, STEPS = 11, 3, 10
@@ -409,7 +410,7 @@ def corrections_for_the_worse(segments: list[Segment], prefix: str) -> list[tupl
     return answered
 
 
-def test_by_default_only_the_items_about_the_agents_own_segments_judge_the_models() -> None:
+def test_gates_on_the_items_about_the_agents_own_segments_expose_a_model_its_own_items_pass() -> None:
     """A correction's items set other behaviour against the agent's: judged by its own items a model
     trained on them looks right; the comparisons of the agent's segments expose it."""
     types = (FeedbackType.COMPARISON, FeedbackType.CORRECTION)
@@ -417,17 +418,17 @@ def test_by_default_only_the_items_about_the_agents_own_segments_judge_the_model
         synthetic_segments(320, seed=3), "x"
     )
     quality = {}
-    for label, config in (("default", {}), ("every type", {"gate_types": tuple(FeedbackType)})):
-        trainer = make_trainer(types, round_seconds=3.0, **config)
+    for label, gate_types in (("agent", AGENT_SEGMENT_TYPES), ("every type", tuple(FeedbackType))):
+        trainer = make_trainer(types, round_seconds=3.0, gate_types=gate_types)
         for query, reply in answered:
             trainer.add(query, reply)
         quality[label] = trainer.train_round().quality[FeedbackType.CORRECTION]
-    assert quality["default"] is not None and quality["default"] < -0.2  # measured -0.42 to -0.52
-    assert quality["every type"] is not None and quality["every type"] > quality["default"] + 0.5  # 0.28-0.34
+    assert quality["agent"] is not None and quality["agent"] < -0.2  # measured -0.42 to -0.52
+    assert quality["every type"] is not None and quality["every type"] > quality["agent"] + 0.5  # 0.28-0.34
 
 
 def test_a_run_asking_none_of_the_gate_types_measures_the_gates_on_every_types_items() -> None:
-    trainer = make_trainer((FeedbackType.CORRECTION,), round_seconds=2.0)
+    trainer = make_trainer((FeedbackType.CORRECTION,), round_seconds=2.0, gate_types=AGENT_SEGMENT_TYPES)
     for query, reply in corrections_for_the_worse(synthetic_segments(320, seed=3), "x"):
         trainer.add(query, reply)
     quality = trainer.train_round().quality[FeedbackType.CORRECTION]
