@@ -25,36 +25,29 @@ POSTURE_INDEX = {"HalfCheetah": (1, 8), "Walker2d": (1, 8), "Hopper": (1, 5)}
 
 def replay(run_dir: Path, episodes: int, deterministic: bool) -> list[dict[str, float]]:
     """Per episode: true return, share of steps flipped, mean and largest |torso angle|, mean forward
-    speed over each half."""
-    from learner_client.agent.evaluation import EVALUATION_SEED, observation_normaliser
-    from learner_client.agent.run import ALGORITHMS
-    from simulation.simulators import make_simulator
+    speed over each half.
 
-    config = json.loads((run_dir / "config.json").read_text())
-    family = config["env_id"].split("-")[0]
+    Raises:
+        FileNotFoundError: ``run_dir`` holds no ``config.json`` (or, known environment, no ``agent.zip``).
+        ValueError: no posture indices for the run's environment (before any model is loaded).
+    """
+    from learner_client.agent.evaluation import SavedPolicy
+
+    env_id = json.loads((run_dir / "config.json").read_text())["env_id"]
+    family = env_id.split("-")[0]
     if family not in POSTURE_INDEX:
-        raise ValueError(f"no posture indices for {config['env_id']}; known: {', '.join(POSTURE_INDEX)}")
+        raise ValueError(f"no posture indices for {env_id}; known: {', '.join(POSTURE_INDEX)}")
     angle_at, speed_at = POSTURE_INDEX[family]
-    model = ALGORITHMS[config["algorithm"]].load(run_dir / "agent.zip", device="cpu")
-    normalise = observation_normaliser(run_dir / "normalization.npz")
-    sim = make_simulator(config["env_id"])
     rows = []
-    try:
+    with SavedPolicy(run_dir) as policy:
         for episode in range(episodes):
-            obs = sim.reset(seed=EVALUATION_SEED + episode)
-            total, angles, speeds, done = 0.0, [], [], False
-            while not done:
-                action, _ = model.predict(normalise(obs.astype(np.float32)), deterministic=deterministic)
-                obs, reward, terminated, truncated = sim.step(np.asarray(action, np.float64))
-                total, done = total + float(reward), terminated or truncated
-                angles.append(float(obs[angle_at]))
-                speeds.append(float(obs[speed_at]))
-            a, v, half = np.abs(angles), np.asarray(speeds), len(speeds) // 2
-            rows.append({"return": total, "flipped": float(np.mean(a > FLIPPED_RAD)), "angle_mean": float(a.mean()),
-                         "angle_max": float(a.max()), "speed_first_half": float(v[:half].mean()),
-                         "speed_second_half": float(v[half:].mean())})  # fmt: skip
-    finally:
-        sim.close()
+            played = policy.play(episode, deterministic)
+            angles, speeds = np.abs(played.observations[:, angle_at]), played.observations[:, speed_at]
+            half = len(speeds) // 2
+            rows.append({"return": played.true_return, "flipped": float(np.mean(angles > FLIPPED_RAD)),
+                         "angle_mean": float(angles.mean()), "angle_max": float(angles.max()),
+                         "speed_first_half": float(speeds[:half].mean()),
+                         "speed_second_half": float(speeds[half:].mean())})  # fmt: skip
     return rows
 
 

@@ -47,6 +47,74 @@ class PolicyEvaluation:
         )
 
 
+@dataclass(frozen=True)
+class Episode:
+    """One played episode: its undiscounted true return and the observation after each step."""
+
+    true_return: float
+    observations: np.ndarray
+    """``(length, *obs_shape)``, as the simulator returned them (not normalised)."""
+
+    @property
+    def length(self) -> int:
+        return len(self.observations)
+
+
+class SavedPolicy:
+    """A finished run's policy, its observation normalisation and the simulator it trained in (time
+    limit included), ready to play episodes from evaluation's seeds. Close it (or use ``with``).
+
+    Raises:
+        FileNotFoundError: the run directory holds no ``agent.zip`` or ``config.json``.
+    """
+
+    def __init__(self, run_dir: Path) -> None:
+        import gymnasium as gym
+
+        from learner_client.agent.run import ALGORITHMS
+        from simulation.simulators import make_simulator
+
+        checkpoint, config_file = run_dir / "agent.zip", run_dir / "config.json"
+        for path in (checkpoint, config_file):
+            if not path.is_file():
+                raise FileNotFoundError(f"{path} does not exist: is {run_dir} a learner run?")
+        config = json.loads(config_file.read_text())
+        self.env_id: str = config["env_id"]
+        self.model = ALGORITHMS[config["algorithm"]].load(checkpoint, device="cpu")
+        self.normalise = observation_normaliser(run_dir / "normalization.npz")
+        self.sim = make_simulator(self.env_id)
+        self.discrete = isinstance(self.sim.action_space, gym.spaces.Discrete)
+
+    @property
+    def timesteps(self) -> int:
+        """Environment steps the policy trained for."""
+        return int(self.model.num_timesteps)
+
+    def play(self, episode: int, deterministic: bool = True) -> Episode:
+        """Episode number ``episode`` (its reset seed: ``EVALUATION_SEED + episode``)."""
+        obs = self.sim.reset(seed=EVALUATION_SEED + episode)
+        total, observations, done = 0.0, [], False
+        while not done:
+            action, _ = self.model.predict(self.normalise(obs.astype(np.float32)), deterministic=deterministic)
+            obs, reward, terminated, truncated = self.sim.step(self._as_env_action(action))
+            total, done = total + float(reward), terminated or truncated
+            observations.append(obs)
+        return Episode(total, np.stack(observations))
+
+    def _as_env_action(self, action: np.ndarray) -> np.ndarray:
+        """The action as RecordingEnv hands it to the simulator."""
+        return np.asarray(action, np.int64).reshape(()) if self.discrete else np.asarray(action, np.float64)
+
+    def close(self) -> None:
+        self.sim.close()
+
+    def __enter__(self) -> SavedPolicy:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+
 def evaluate_run(run_dir: Path, episodes: int = 10, deterministic: bool = True) -> PolicyEvaluation:
     """Play the run's saved policy on the true reward and write ``evaluation.json`` beside it.
 
@@ -54,42 +122,12 @@ def evaluate_run(run_dir: Path, episodes: int = 10, deterministic: bool = True) 
         FileNotFoundError: the run directory holds no ``agent.zip`` or ``config.json``.
         ValueError: ``episodes`` < 1.
     """
-    import gymnasium as gym
-
-    from learner_client.agent.run import ALGORITHMS
-    from simulation.simulators import make_simulator
-
     if episodes < 1:
         raise ValueError(f"evaluate at least one episode, got {episodes}")
-    checkpoint, config_file = run_dir / "agent.zip", run_dir / "config.json"
-    for path in (checkpoint, config_file):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path} does not exist: is {run_dir} a learner run?")
-    config = json.loads(config_file.read_text())
-    algorithm = ALGORITHMS[config["algorithm"]]
-    model = algorithm.load(checkpoint, device="cpu")
-    normalise = observation_normaliser(run_dir / "normalization.npz")
-    sim = make_simulator(config["env_id"])  # the simulator the agent trained in, time limit included
-    discrete = isinstance(sim.action_space, gym.spaces.Discrete)
-
-    def as_env_action(action: np.ndarray) -> np.ndarray:  # as RecordingEnv hands actions to the simulator
-        return np.asarray(action, np.int64).reshape(()) if discrete else np.asarray(action, np.float64)
-
-    returns, lengths = [], []
-    try:
-        for episode in range(episodes):
-            obs = sim.reset(seed=EVALUATION_SEED + episode)
-            total, length, done = 0.0, 0, False
-            while not done:
-                action, _ = model.predict(normalise(obs.astype(np.float32)), deterministic=deterministic)
-                obs, reward, terminated, truncated = sim.step(as_env_action(action))
-                total, length, done = total + float(reward), length + 1, terminated or truncated
-            returns.append(total)
-            lengths.append(length)
-    finally:
-        sim.close()
-    result = PolicyEvaluation(config["env_id"], int(model.num_timesteps), episodes, deterministic, tuple(returns),
-                              tuple(lengths))  # fmt: skip
+    with SavedPolicy(run_dir) as policy:
+        played = [policy.play(episode, deterministic) for episode in range(episodes)]
+        result = PolicyEvaluation(policy.env_id, policy.timesteps, episodes, deterministic,
+                                  tuple(e.true_return for e in played), tuple(e.length for e in played))  # fmt: skip
     (run_dir / EVALUATION_FILE).write_text(json.dumps({**asdict(result), "mean": result.mean, "std": result.std}))
     return result
 
