@@ -3,9 +3,12 @@
 A final policy can run at expert pace in some episodes and go nowhere in others; its mean return
 hides which. This replays ``learner-client evaluate``'s episodes (same seeds) and reads the torso's
 pitch and the forward speed from the observation, so a flip (|angle| > 1.6 rad) and a stuck pose
-(a tilted torso at speed 0) tell apart (``diagnosis.md`` H9f).
+(a tilted torso at speed 0) tell apart (``diagnosis.md`` H9f). With ``--reward`` it also scores
+every step as the agent was paid in training, by the run's last reward models
+(``reward_models.npz``) under its own combination, gates and shift: the mean learned reward of each
+half, and the share of steps at the clip (``joint + shift < 0``, all paid the same 0).
 
-Run:  python -m bench.learning.posture --run-dir runs/check/HalfCheetah-v5/mix/seed0 --stochastic
+Run:  python -m bench.learning.posture --run-dir runs/check/HalfCheetah-v5/mix/seed0 --stochastic --reward
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +26,16 @@ POSTURE_INDEX = {"HalfCheetah": (1, 8), "Walker2d": (1, 8), "Hopper": (1, 5)}
 """Per environment family: the observation's (torso pitch, forward speed) indices (positions exclude x)."""
 
 
-def replay(run_dir: Path, episodes: int, deterministic: bool) -> list[dict[str, float]]:
+LearnedReward = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""``(observations, actions)`` -> the reward paid at each step and whether the clip bound there."""
+
+
+def replay(
+    run_dir: Path, episodes: int, deterministic: bool, learned: LearnedReward | None = None
+) -> list[dict[str, float]]:
     """Per episode: true return, share of steps flipped, mean and largest |torso angle|, mean forward
-    speed over each half.
+    speed over each half; with ``learned``, the mean learned reward of each half and the share of
+    steps clipped.
 
     Raises:
         FileNotFoundError: ``run_dir`` holds no ``config.json`` (or, known environment, no ``agent.zip``).
@@ -44,11 +54,46 @@ def replay(run_dir: Path, episodes: int, deterministic: bool) -> list[dict[str, 
             played = policy.play(episode, deterministic)
             angles, speeds = np.abs(played.observations[:, angle_at]), played.observations[:, speed_at]
             half = len(speeds) // 2
-            rows.append({"return": played.true_return, "flipped": float(np.mean(angles > FLIPPED_RAD)),
-                         "angle_mean": float(angles.mean()), "angle_max": float(angles.max()),
-                         "speed_first_half": float(speeds[:half].mean()),
-                         "speed_second_half": float(speeds[half:].mean())})  # fmt: skip
+            row = {"return": played.true_return, "flipped": float(np.mean(angles > FLIPPED_RAD)),
+                   "angle_mean": float(angles.mean()), "angle_max": float(angles.max()),
+                   "speed_first_half": float(speeds[:half].mean()),
+                   "speed_second_half": float(speeds[half:].mean())}  # fmt: skip
+            if learned is not None:
+                paid, clipped = learned(played.observations, played.actions)
+                row |= {"learned_first_half": float(paid[:half].mean()),
+                        "learned_second_half": float(paid[half:].mean()), "clipped": float(clipped.mean())}  # fmt: skip
+            rows.append(row)
     return rows
+
+
+def learned_reward(run_dir: Path) -> LearnedReward:
+    """The run's last published reward models, combined, gated and shifted as its config says.
+
+    Raises:
+        FileNotFoundError: the run directory holds no ``reward_models.npz`` (a true-reward run).
+    """
+    from learner_client.messages import EncoderSpec, load_model_message, snapshot_from
+    from learner_client.reward.joint import JointReward, combine
+
+    path = run_dir / "reward_models.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: a true-reward run has no learned reward to score")
+    config = json.loads((run_dir / "config.json").read_text())
+    message = load_model_message(path)
+    joint = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
+                        config["gate_power"])  # fmt: skip
+
+    def score(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if joint.snapshot is None:  # built here: the encoder needs the action's width
+            spec = EncoderSpec(observations.shape[1:], actions.reshape(len(actions), -1).shape[1], None)
+            joint.publish_with_stats(snapshot_from(message, spec), message.stats_mean, message.stats_var,
+                                     message.stats_count)  # fmt: skip
+        z, variance, weights = joint.scored(observations, actions, update=False)
+        combined = combine(z, variance, joint.combination, weights)
+        clipped = combined + joint.shift < 0 if joint.shift else np.zeros(len(combined), bool)
+        return joint.shifted(combined), clipped
+
+    return score
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -56,14 +101,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--run-dir", type=Path, required=True)
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--stochastic", action="store_true", help="sample actions (default: the policy's mean)")
+    p.add_argument("--reward", action="store_true", help="score every step with the run's learned reward")
     args = p.parse_args(argv)
     if not (args.run_dir / "agent.zip").is_file():
         print(f"posture: {args.run_dir} holds no agent.zip: is it a learner run?", file=sys.stderr)
         return 2
-    for i, row in enumerate(replay(args.run_dir, args.episodes, deterministic=not args.stochastic)):
-        print(f"episode {i}: return {row['return']:7.0f}, flipped {row['flipped']:.2f}, |torso angle| mean "
-              f"{row['angle_mean']:.2f} max {row['angle_max']:.2f}, forward speed {row['speed_first_half']:+.1f} "
-              f"then {row['speed_second_half']:+.1f}")  # fmt: skip
+    if args.reward and not (args.run_dir / "reward_models.npz").is_file():
+        print(f"posture: {args.run_dir} holds no reward_models.npz: --reward needs a learned-reward run",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    learned = learned_reward(args.run_dir) if args.reward else None
+    for i, row in enumerate(replay(args.run_dir, args.episodes, not args.stochastic, learned)):
+        line = (f"episode {i}: return {row['return']:7.0f}, flipped {row['flipped']:.2f}, |torso angle| mean "
+                f"{row['angle_mean']:.2f} max {row['angle_max']:.2f}, forward speed {row['speed_first_half']:+.1f} "
+                f"then {row['speed_second_half']:+.1f}")  # fmt: skip
+        if learned is not None:
+            line += (f", learned reward {row['learned_first_half']:+.2f} then {row['learned_second_half']:+.2f}"
+                     f" ({row['clipped']:.0%} of steps clipped)")  # fmt: skip
+        print(line)
     return 0
 
 

@@ -49,11 +49,15 @@ class PolicyEvaluation:
 
 @dataclass(frozen=True)
 class Episode:
-    """One played episode: its undiscounted true return and the observation after each step."""
+    """One played episode: its undiscounted true return, each step's observation and the action
+    taken at it (the pair a learned reward scores)."""
 
     true_return: float
     observations: np.ndarray
-    """``(length, *obs_shape)``, as the simulator returned them (not normalised)."""
+    """``(length, *obs_shape)``: the observation each action was taken at, as the simulator gave
+    it (not normalised)."""
+    actions: np.ndarray
+    """``(length, ...)``, as the simulator received them."""
 
     @property
     def length(self) -> int:
@@ -93,13 +97,14 @@ class SavedPolicy:
     def play(self, episode: int, deterministic: bool = True) -> Episode:
         """Episode number ``episode`` (its reset seed: ``EVALUATION_SEED + episode``)."""
         obs = self.sim.reset(seed=EVALUATION_SEED + episode)
-        total, observations, done = 0.0, [], False
+        total, observations, actions, done = 0.0, [], [], False
         while not done:
             action, _ = self.model.predict(self.normalise(obs.astype(np.float32)), deterministic=deterministic)
-            obs, reward, terminated, truncated = self.sim.step(self._as_env_action(action))
+            observations.append(np.array(obs))  # a copy: a simulator may hand out its own buffer
+            actions.append(self._as_env_action(action))
+            obs, reward, terminated, truncated = self.sim.step(actions[-1])
             total, done = total + float(reward), terminated or truncated
-            observations.append(obs)
-        return Episode(total, np.stack(observations))
+        return Episode(total, np.stack(observations), np.stack(actions))
 
     def _as_env_action(self, action: np.ndarray) -> np.ndarray:
         """The action as RecordingEnv hands it to the simulator."""

@@ -4,13 +4,19 @@ learner run and environments it has no indices for."""
 from __future__ import annotations
 
 import json
+import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bench.learning.posture import POSTURE_INDEX, main, replay
+from bench.learning.posture import POSTURE_INDEX, learned_reward, main, replay
 from learner_client.agent.evaluation import SavedPolicy, evaluate_run
+from learner_client.messages import EncoderSpec, ModelMessage, save_model_message, snapshot_from
+from learner_client.reward.joint import JointReward
+from learner_client.reward.model import MaskedMLP, RewardNetConfig
+from protocol import FeedbackType
 from tests.support import TEST_ENV
 from tests.support.learners import run_learner
 
@@ -39,6 +45,52 @@ def test_the_posture_columns_read_the_torso_pitch_and_the_forward_speed(trained_
     assert rows[0]["angle_max"] == pytest.approx(np.abs(played.observations[:, angle_at]).max())
     # Hopper-v5's observation: qpos[1:] (z, pitch, 3 joints) then qvel (x velocity first, at index 5).
     assert (angle_at, speed_at) == (1, 5) and played.observations.shape[1] == 11
+
+
+def models(standardised_from: float) -> ModelMessage:
+    """Two small reward models of Hopper's (11 + 3)-wide pairs, standardised as if their running mean
+    were ``standardised_from`` (high: every step below the clip)."""
+    config = RewardNetConfig(hidden=(16, 8), seed=3)
+    nets = [MaskedMLP(14, replace(config, seed=3 + i)) for i in range(2)]
+    return ModelMessage(
+        version=5, trained=(FeedbackType.COMPARISON, FeedbackType.DESCRIPTION), net_config=config, input_dim=14,
+        states=tuple({k: v.numpy().copy() for k, v in net.state_dict().items()} for net in nets),
+        encoder={"mean": np.zeros(14, np.float32), "std": np.ones(14, np.float32)},
+        stats_mean=np.full(2, standardised_from), stats_var=np.full(2, 0.01), stats_count=100.0, gates=(0.9, 0.4),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(("standardised_from", "clipped"), [(-100.0, 0.0), (100.0, 1.0)])
+def test_the_learned_reward_pays_each_step_as_training_did_and_counts_the_clip(
+    trained_run: Path, tmp_path: Path, standardised_from: float, clipped: float
+) -> None:
+    run_dir = tmp_path / "run"
+    shutil.copytree(trained_run, run_dir)
+    message = models(standardised_from)
+    save_model_message(message, run_dir / "reward_models.npz")
+    config = json.loads((run_dir / "config.json").read_text())
+    rows = replay(run_dir, episodes=1, deterministic=True, learned=learned_reward(run_dir))
+    assert rows[0]["clipped"] == clipped and config["reward_shift"] == 2.0
+    with SavedPolicy(run_dir) as policy:
+        played = policy.play(0)
+    trained = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
+                          config["gate_power"])  # fmt: skip
+    trained.publish_with_stats(snapshot_from(message, EncoderSpec((11,), 3, None)), message.stats_mean,
+                               message.stats_var, message.stats_count)  # fmt: skip
+    paid = trained(played.observations, played.actions, update=False)
+    half = played.length // 2
+    assert rows[0]["learned_first_half"] == pytest.approx(float(paid[:half].mean()), rel=1e-5)
+    assert rows[0]["learned_second_half"] == pytest.approx(float(paid[half:].mean()), rel=1e-5)
+    assert (paid == 0).all() if clipped else (paid > 0).all()
+
+
+def test_a_true_reward_run_has_no_learned_reward_to_score(
+    trained_run: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(FileNotFoundError, match="no learned reward to score"):
+        learned_reward(trained_run)
+    assert main(["--run-dir", str(trained_run), "--reward"]) == 2
+    assert "holds no reward_models.npz" in capsys.readouterr().err
 
 
 def test_a_directory_without_an_agent_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
