@@ -157,6 +157,7 @@ class FeedbackCallback(BaseCallback):
         self._last_relabel = 0
         self._relabelled_version = 0
         self._contact_s = 0.0
+        self._scored_at_row = self._clipped_at_row = 0
 
     def _on_step(self) -> bool:
         if self.num_timesteps - self._last_check >= self.check_every:
@@ -212,6 +213,7 @@ class FeedbackCallback(BaseCallback):
         self._log_choices()
         if self.reward_env is not None and self.reward_env.learned_returns:
             self.logger.record("rollout/learned_ep_rew_mean", statistics.fmean(self.reward_env.learned_returns))
+        self._log_clipped_share()
         scoring = self.reward_env.reward_seconds if self.reward_env is not None else 0.0
         self.logger.record("learner/reward_scoring_s", scoring)
         self.logger.record("learner/relabel_s", self.relabel_s)
@@ -225,6 +227,17 @@ class FeedbackCallback(BaseCallback):
         self.logger.record("learner/planning_cpu_s", stats.planning_cpu_s)
         self.logger.record("learner/invalid_segments", sum(self.training_env.get_attr("invalid_segments")))
         self.logger.record("learner/wait_s", self.wait_s())
+
+    def _log_clipped_share(self) -> None:
+        """``rollout/clipped_share``: of the agent's steps scored since the last row, the share the
+        survival shift's clip paid 0 (a policy stuck where the reward is flat shows here first)."""
+        if self.reward_env is None:
+            return
+        scored, clipped = self.reward_env.scored_steps, self.reward_env.clipped_steps
+        if scored > self._scored_at_row:
+            share = (clipped - self._clipped_at_row) / (scored - self._scored_at_row)
+            self.logger.record("rollout/clipped_share", share)
+        self._scored_at_row, self._clipped_at_row = scored, clipped
 
     def _log_choices(self) -> None:
         """The queries chosen per type so far, and what the latest choice weighed; every choice not

@@ -146,6 +146,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         learned_returns: undiscounted returns under the learned reward (as scored at each step) of
             the last ``RETURN_MEMORY`` episodes: beside the true return, it tells a policy that
             exploits the learned reward (learned up, true down) from one that stops learning.
+        scored_steps, clipped_steps: agent steps scored by a model, and of them those the survival
+            shift's clip paid 0 (every pose scored below ``-shift`` std pays the same: no signal).
     """
 
     RETURN_MEMORY = 100
@@ -159,6 +161,8 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.reward_seconds = 0.0
         self._episode_returns = np.zeros(venv.num_envs)
         self.learned_returns: deque[float] = deque(maxlen=self.RETURN_MEMORY)
+        self.scored_steps = 0
+        self.clipped_steps = 0
 
     def reset(self) -> Any:
         self._obs = self.venv.reset()
@@ -174,6 +178,10 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         started = time.perf_counter()
         rewards = self.joint_reward(self._obs, self._actions)  # the pair the agent acted on
         self.reward_seconds += time.perf_counter() - started
+        if self.joint_reward.snapshot is not None:
+            self.scored_steps += len(rewards)
+            if self.joint_reward.shift:
+                self.clipped_steps += int(np.count_nonzero(rewards <= 0.0))
         for info, true_reward in zip(infos, true_rewards, strict=True):
             info["true_reward"] = float(true_reward)
         self._episode_returns += rewards

@@ -69,6 +69,8 @@ def test_a_short_run_asks_every_type_and_learns(first_run: Path) -> None:
     assert {"rollout/learned_ep_rew_mean", "feedback/asked_rating", "chooser/chosen_rating"} <= header, header
     assert {f"reward/{loss}_{t}" for t in labelled for loss in ("train_loss", "validation_loss")} & header, header
     assert any(h.startswith("chooser/uncertainty_") for h in header), header
+    clipped = [float(r["rollout/clipped_share"]) for r in progress if r.get("rollout/clipped_share")]
+    assert clipped and all(0.0 <= share <= 1.0 for share in clipped), progress  # rows after the first model
     with (first_run / "logs" / "choices.csv").open() as f:
         choices = list(csv.DictReader(f))
     assert len(choices) == len(rows), (choices, rows)  # one per query sent

@@ -301,6 +301,27 @@ def test_learned_reward_is_zero_before_any_model(hopper_venvs: tuple[DummyVecEnv
     _, rewards, _, infos = env.step(np.zeros((2, 3), dtype=np.float32))
     np.testing.assert_array_equal(rewards, [0.0, 0.0])
     assert all(info["true_reward"] != 0.0 for info in infos)  # Hopper's healthy reward is there to log
+    assert env.scored_steps == env.clipped_steps == 0  # the zeros of no model are not the clip's
+
+
+def test_the_steps_the_survival_shifts_clip_pays_nothing_are_counted(
+    hopper_venvs: tuple[DummyVecEnv, DummyVecEnv],
+) -> None:
+    """r(s, a) = 3 a[1], shifted by 2 and clipped at 0: every action with a[1] < -2/3 pays 0."""
+    weights = np.zeros((1, 11 + 3))
+    weights[0, 11 + 1] = 3.0
+    joint_reward = JointReward(shift=2.0)
+    joint_reward.publish_with_stats(linear_snapshot({RATING: weights}, 11, 3), np.zeros(1), np.ones(1), count=1e15)
+    env = LearnedRewardVecEnv(hopper_venvs[0], joint_reward)
+    env.reset()
+    actions_space = gym.spaces.Box(-1.0, 1.0, (2, 3), np.float32, seed=1)
+    below = 0
+    for _ in range(60):
+        actions = actions_space.sample()
+        _, rewards, _, _ = env.step(actions)
+        np.testing.assert_allclose(rewards, np.maximum(3 * actions[:, 1] + 2, 0), rtol=1e-5, atol=1e-5)
+        below += int(np.count_nonzero(3 * actions[:, 1] + 2 < 0))
+    assert env.scored_steps == 120 and env.clipped_steps == below and 5 < below < 40
 
 
 # --- relabelling an off-policy agent's replay buffer -------------------------------------------------
