@@ -238,7 +238,10 @@ class LearnerConfig:
     H9e-H9f: better final policies on HalfCheetah-v5 at 500k, lower training returns late in the run, so not the
     default). A run that asks none of them measures the gates on every type's items."""
     reward_shift: float = REWARD_SHIFT
-    """Added to the standardised joint reward, then clipped at 0 (0: off); keeps being alive worth something."""
+    """Added to the standardised joint reward (0: off); keeps being alive worth something."""
+    reward_clip: bool = field(default=True, metadata=option(negate="--no-reward-clip"))
+    """Clip the shifted joint reward at 0, so that no step pays less than ending the episode. Every step scored
+    below -shift std then pays the same 0, with nothing to climb out by (diagnosis.md H9g)."""
     segment_length: int = 50
     """Steps of the recorded segments queries ask about."""
     n_envs: int = 4

@@ -72,6 +72,9 @@ PEER = "peer"
 
 MODIFIERS: dict[str, list[str]] = {
     "shift0": ["--reward-shift", "0"],
+    # H9g: the survival shift without its clip at 0 (on HalfCheetah-v5, which never ends an episode,
+    # the same as no shift: the clip is all the shift changes there).
+    "noclip": ["--no-reward-clip"],
     # H8: disagreement picks the pairs whose preference the masks doubt most, which are near-ties,
     # and the paper's teacher answers near-ties "equal"; the peer's fragments are random.
     "random_segments": ["--segment-choice", "random"],

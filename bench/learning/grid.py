@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,10 @@ from bench.learning.curves import downsampled_progress
 DEFAULT_RESULTS = Path(__file__).resolve().parents[1] / "results" / "learning" / "cells.jsonl"
 ORACLE_READY_S = 300.0
 STOP_GRACE_S = 30.0
+SIGNAL_POLL_S = 0.5
+"""How often the main thread wakes while cells run. Python runs signal handlers in the main thread
+only, and a SIGTERM that the kernel hands to another thread (an oracle's Zenoh session's, say) wakes
+no blocked wait: the driver once went on starting learners 40 s after it."""
 
 
 @dataclass(frozen=True)
@@ -113,12 +117,20 @@ _stopping = threading.Event()
 
 def _spawn(command: Sequence[str], log: Path) -> subprocess.Popen[bytes]:
     """Start ``command`` in a process group of its own (so its own children can be stopped with it),
-    stopped by the kernel if this driver dies first; remembered, so that a signal stops them all."""
+    stopped by the kernel if this driver dies first; remembered, so that a signal stops them all.
+
+    Raises:
+        CellFailed: the driver was stopped (the process, started as the signal came, is stopped again).
+    """
     from network.processes import spawn
 
     process = spawn(command, log_path=log)
     with _children_lock:
         _children.add(process)
+        stopping = _stopping.is_set()  # set before the signal's handler took the lock: it may have missed this one
+    if stopping:
+        _stop(process, grace_s=10.0)
+        raise CellFailed(f"interrupted before the {log.stem} of {log.parent} began")
     return process
 
 
@@ -134,10 +146,15 @@ def _stop(process: subprocess.Popen[bytes], grace_s: float = STOP_GRACE_S) -> No
 
 
 def stop_all_children() -> None:
+    """Stop every child at once: an oracle still starting up takes its whole grace to go, and one
+    after the other two of them kept a stopped driver waiting 20 s."""
     with _children_lock:
         children = list(_children)
-    for child in children:
-        _stop(child, grace_s=10.0)
+    stoppers = [threading.Thread(target=_stop, args=(child, 10.0)) for child in children]
+    for stopper in stoppers:
+        stopper.start()
+    for stopper in stoppers:
+        stopper.join()
 
 
 @contextlib.contextmanager
@@ -147,7 +164,7 @@ def oracle_for(cell: Cell, run_dir: Path, settings: GridSettings) -> Iterator[st
     if not needs_oracle(cell.config):
         yield None
         return
-    from network.processes import oracle_command, wait_until_answering
+    from network.processes import ServerExited, oracle_command, wait_until_answering
     from network.zenoh_config import free_port
 
     port = free_port()
@@ -161,7 +178,12 @@ def oracle_for(cell: Cell, run_dir: Path, settings: GridSettings) -> Iterator[st
     server = _spawn(command, run_dir / "oracle.log")
     endpoint = f"tcp/127.0.0.1:{port}"
     try:
-        wait_until_answering(endpoint, cell.env_id, process=server, timeout_s=ORACLE_READY_S)
+        try:
+            wait_until_answering(endpoint, cell.env_id, process=server, timeout_s=ORACLE_READY_S)
+        except (ServerExited, TimeoutError) as error:  # one cell's oracle fails, not the grid
+            if _stopping.is_set():
+                raise CellFailed(f"{cell.key}: interrupted") from error
+            raise CellFailed(f"{cell.key}: its oracle never answered ({error}); see {run_dir}/oracle.log") from error
         keep_calibration(cache, state_dir, cell.env_id)
         yield endpoint
     finally:
@@ -334,7 +356,11 @@ def run_grid(cells: Sequence[Cell], settings: GridSettings) -> int:
               f"{record['steps_per_s']:.0f} steps/s, {time.monotonic() - started:.0f} s", flush=True)  # fmt: skip
 
     with ThreadPoolExecutor(max_workers=settings.parallel) as pool:
-        list(pool.map(one, todo))
+        pending = {pool.submit(one, cell) for cell in todo}
+        while pending:  # never one blocking wait: a signal's handler runs only when this thread wakes
+            done_now, pending = wait(pending, timeout=SIGNAL_POLL_S)
+            for future in done_now:
+                future.result()
     return failures
 
 

@@ -80,8 +80,9 @@ def learned_reward(run_dir: Path) -> LearnedReward:
         raise FileNotFoundError(f"{path} does not exist: a true-reward run has no learned reward to score")
     config = json.loads((run_dir / "config.json").read_text())
     message = load_model_message(path)
+    clip = config.get("reward_clip", True)  # runs from before the option were clipped
     joint = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
-                        config["gate_power"])  # fmt: skip
+                        config["gate_power"], clip)  # fmt: skip
 
     def score(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if joint.snapshot is None:  # built here: the encoder needs the action's width
@@ -90,7 +91,7 @@ def learned_reward(run_dir: Path) -> LearnedReward:
                                      message.stats_count)  # fmt: skip
         z, variance, weights = joint.scored(observations, actions, update=False)
         combined = combine(z, variance, joint.combination, weights)
-        clipped = combined + joint.shift < 0 if joint.shift else np.zeros(len(combined), bool)
+        clipped = combined + joint.shift < 0 if joint.shift and joint.clip else np.zeros(len(combined), bool)
         return joint.shifted(combined), clipped
 
     return score

@@ -192,7 +192,7 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
     (run_dir / "config.toml").write_text(settings.to_toml(config))  # learner-client --config reads it back
     learned = config.reward is RewardSource.LEARNED
-    joint_reward = JointReward(config.combination, config.reward_shift, config.gate_by_validation, config.gate_power)
+    joint_reward = JointReward.of(config)
     side: FeedbackSide | None = None
     sink = _Sink()
     base_env = make_vec_env(config, sink)

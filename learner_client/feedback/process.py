@@ -130,9 +130,7 @@ class _Child:
         self.config, self.outbox = config, outbox
         self.pool = SegmentPool()
         # the child's own view, for selection
-        self.joint_reward = JointReward(
-            config.combination, config.reward_shift, config.gate_by_validation, config.gate_power
-        )
+        self.joint_reward = JointReward.of(config)
         self.store = FeedbackStore(config.run_dir / "feedback.sqlite")
         self.session = zenoh.open(session_config(config))
         self.net_config = RewardNetConfig(hidden=config.reward_hidden, seed=config.seed)

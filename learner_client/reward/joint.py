@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
-from learner_client.config import REWARD_SHIFT, Combination
+from learner_client.config import REWARD_SHIFT, Combination, LearnerConfig
 from learner_client.reward.model import FeatureEncoder, TypedRewardNet
 from protocol import FeedbackType
 
@@ -67,7 +67,8 @@ class JointReward:
 
     Args:
         combination: average the standardised types, or weight them by inverse uncertainty.
-        shift: added before clipping at 0 (``REWARD_SHIFT``).
+        shift: added to the combined, standardised reward (``REWARD_SHIFT``).
+        clip: clip the shifted reward at 0 (no step pays less than ending the episode).
         gated: weigh each type also by its snapshot's validation gate (``validation.py``).
         gate_power: the gates are raised to this power in the combination (not in the type
             choice): 1 weighs a type by its gate; higher powers give the best-validated types
@@ -83,6 +84,7 @@ class JointReward:
         shift: float = REWARD_SHIFT,
         gated: bool = True,
         gate_power: float = 1.0,
+        clip: bool = True,
     ) -> None:
         if gate_power < 0:
             raise ValueError(f"gate_power must be >= 0, got {gate_power}")
@@ -90,6 +92,7 @@ class JointReward:
         self.shift = float(shift)
         self.gated = gated
         self.gate_power = float(gate_power)
+        self.clip = clip
         self._snapshot: RewardSnapshot | None = None
         self._stats: RunningMeanStd | None = None
         self._lock = threading.Lock()
@@ -186,11 +189,19 @@ class JointReward:
         z, variance, gates = self.scored(observations, actions, update)
         return self.shifted(combine(z, variance, self.combination, gates), has_model=len(z) > 0)
 
+    @classmethod
+    def of(cls, config: LearnerConfig) -> JointReward:
+        """The joint reward a run's settings describe."""
+        return cls(config.combination, config.reward_shift, config.gate_by_validation, config.gate_power,
+                   config.reward_clip)  # fmt: skip
+
     def shifted(self, joint: np.ndarray, has_model: bool = True) -> np.ndarray:
-        """``max(joint + shift, 0)`` (no shift, ``shift = 0``; zeros before any model)."""
+        """``max(joint + shift, 0)``, or ``joint + shift`` unclipped (no shift, ``shift = 0``; zeros
+        before any model)."""
         if self.shift == 0.0 or not has_model:
             return joint
-        return np.maximum(joint + self.shift, 0.0).astype(np.float32)
+        shifted = joint + self.shift
+        return (np.maximum(shifted, 0.0) if self.clip else shifted).astype(np.float32)
 
 
 def fold(stats: RunningMeanStd, batch: np.ndarray) -> None:

@@ -24,6 +24,7 @@ SMALL_ORACLE = "--clusters 50 --calibration-steps 500 --calibration-segments 20 
 
 def test_configs_compose_with_modifiers_and_name_what_is_unknown() -> None:
     assert config_args("mix+shift0")[-2:] == ["--reward-shift", "0"]
+    assert config_args("mix_gate_agent+noclip")[-1] == "--no-reward-clip"
     assert config_args("comparison") == ["--types", "comparison"]
     assert not is_learned("true+shift0") and is_learned("mix_mean")
     with pytest.raises(KeyError, match="unknown config 'nope'"):
@@ -110,6 +111,39 @@ def test_an_interrupted_grid_resumes_its_cell_and_records_every_cell_once(tmp_pa
     assert learned["sitting"] and learned["sitting"] != records[0]["sitting"]  # two runs of the driver
     assert re.fullmatch(r"[0-9a-f]{40}(\+changes)?", learned["commit"]), learned["commit"]
     assert learned["cpu_s"]["training"] > 0 and records[0]["cpu_s"]["feedback"] == 0  # the true reward has none
+    assert _processes_under(tmp_path) == []
+
+
+@pytest.mark.slow
+def test_a_grid_stopped_while_its_oracles_start_stops_and_starts_no_learner(tmp_path: Path) -> None:
+    """SIGTERM while two oracles start up: the driver once went on, started both learners some 40 s
+    later and ran their cells (the signal had gone to a Zenoh thread, and the main thread slept in
+    one blocking wait)."""
+    runs = tmp_path / "runs"
+    command = [
+        sys.executable, "-m", "bench.learning.grid", "--envs", "Swimmer-v5", "--configs", "comparison",
+        "--seeds", "0,1", "--timesteps", str(GRID_STEPS), "--budget", "24", "--episodes", "1", "--parallel", "2",
+        "--runs-dir", str(runs), "--results", str(tmp_path / "cells.jsonl"), "--oracle-args", SMALL_ORACLE,
+    ]  # fmt: skip
+    log = (tmp_path / "driver.log").open("wb")
+    driver = subprocess.Popen(command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                              env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    oracle_logs = [runs / "Swimmer-v5" / "comparison" / f"seed{seed}" / "oracle.log" for seed in (0, 1)]
+    try:
+        deadline = time.monotonic() + 120
+        while not all(path.is_file() for path in oracle_logs):
+            assert driver.poll() is None and time.monotonic() < deadline, (tmp_path / "driver.log").read_text()
+            time.sleep(0.05)
+        driver.send_signal(signal.SIGTERM)
+        assert driver.wait(timeout=45) != 0  # the oracles' startup grace, not a whole cell
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+        log.close()
+    output = (tmp_path / "driver.log").read_text()
+    assert output.count("[failed]") == 2 and "interrupted" in output, output
+    assert not list(runs.rglob("learner.log")), "a learner started after the signal"
+    time.sleep(1.0)
     assert _processes_under(tmp_path) == []
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from learner_client.config import LearnerConfig
 from learner_client.reward.joint import (
     REWARD_SHIFT,
     VARIANCE_FLOOR,
@@ -237,6 +238,21 @@ def test_the_joint_reward_is_shifted_positive_and_clipped_at_zero() -> None:
     np.testing.assert_allclose(r, np.maximum(z + REWARD_SHIFT, 0.0), rtol=1e-6, atol=1e-6)
     assert abs(float(z.mean())) < 0.1 and (r > 0).mean() > 0.95
     assert (np.argsort(z[r > 0]) == np.argsort(r[r > 0])).all()
+
+
+def test_unclipped_the_shift_keeps_every_steps_order() -> None:
+    """Without the clip no two steps below ``-shift`` std pay alike: the reward is ``z + shift``."""
+    observations, actions = _pairs(500, seed=0)
+    unshifted, unclipped = JointReward(shift=0.0), JointReward(shift=0.5, clip=False)
+    for joint in (unshifted, unclipped):
+        joint.publish(_snapshot(), observations, actions)
+    z = unshifted(observations, actions, update=False)
+    r = unclipped(observations, actions, update=False)
+    np.testing.assert_allclose(r, z + 0.5, rtol=1e-6, atol=1e-6)
+    assert (r < 0).mean() > 0.1, "few steps below -shift std: the clip would hardly have bound"
+    config = LearnerConfig(reward_clip=False, reward_shift=1.5, gate_power=2.0)
+    built = JointReward.of(config)
+    assert (built.clip, built.shift, built.gate_power, built.combination) == (False, 1.5, 2.0, config.combination)
 
 
 def test_a_gate_of_zero_leaves_its_type_out_of_either_combination() -> None:
