@@ -370,6 +370,21 @@ def _on_signal(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
+def parse_cells(text: str) -> list[Cell]:
+    """``ENV/CONFIG/seedN,...`` (the keys of the results file) as cells.
+
+    Raises:
+        ValueError: a key not of that form.
+    """
+    cells = []
+    for key in (k.strip() for k in text.split(",") if k.strip()):
+        parts = key.split("/")
+        if len(parts) != 3 or not parts[2].startswith("seed") or not parts[2][4:].isdigit():
+            raise ValueError(f"cell {key!r} is not ENV/CONFIG/seedN (e.g. Walker2d-v5/mix+noclip/seed0)")
+        cells.append(Cell(parts[0], parts[1], int(parts[2][4:])))
+    return cells
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m bench.learning.grid", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)  # fmt: skip
@@ -377,6 +392,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--configs", default="true,mix", help=f"comma-separated, each one of {sorted(CONFIGS)} or "
                    f"{PEER}, optionally with +modifiers (e.g. mix+shift0)")  # fmt: skip
     p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--cells", default="", help="comma-separated cell keys ENV/CONFIG/seedN, run in this order "
+                   "instead of --envs x --configs x --seeds (e.g. two unrelated cells side by side)")  # fmt: skip
     p.add_argument("--timesteps", type=int, default=500_000)
     p.add_argument("--budget", type=int, default=1500, help="feedback items per learned cell")
     p.add_argument("--parallel", type=int, default=1, help="cells side by side (2 fit two cores)")
@@ -391,19 +408,18 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     try:
-        for config in configs:
-            config_args(config)
-    except KeyError as error:
+        cells = parse_cells(args.cells) if args.cells else [
+            Cell(env, config.strip(), int(seed))
+            for env in args.envs.split(",")
+            for config in args.configs.split(",") if config.strip()
+            for seed in args.seeds.split(",")
+        ]  # fmt: skip
+        for cell in cells:
+            config_args(cell.config)
+    except (KeyError, ValueError) as error:
         print(f"grid: {error.args[0]}", file=sys.stderr)
         return 2
-    cells = [
-        Cell(env, config, int(seed))
-        for env in args.envs.split(",")
-        for config in configs
-        for seed in args.seeds.split(",")
-    ]
     settings = GridSettings(
         timesteps=args.timesteps, budget=args.budget, runs_dir=args.runs_dir, results=args.results,
         parallel=max(1, args.parallel), evaluation_episodes=args.episodes, checkpoint_every=args.checkpoint_every,

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from bench.learning.configs import config_args, is_learned, oracle_args
-from bench.learning.grid import append_result, finished_keys
+from bench.learning.grid import Cell, append_result, finished_keys, main, parse_cells
 
 REPO = Path(__file__).resolve().parents[2]
 SMALL_ORACLE = "--clusters 50 --calibration-steps 500 --calibration-segments 20 --workers 1"
@@ -35,6 +35,17 @@ def test_configs_compose_with_modifiers_and_name_what_is_unknown() -> None:
     assert config_args("comparison+random_segments") == ["--types", "comparison", "--segment-choice", "random"]
     assert oracle_args("comparison+noties+shift0") == ["--equal-fraction", "0"] and oracle_args("mix") == []
     assert oracle_args("mix+tiewindow") == ["--tie-window", "1000"]
+
+
+def test_cells_named_by_their_keys_run_in_that_order(capsys: pytest.CaptureFixture[str]) -> None:
+    cells = parse_cells("Walker2d-v5/mix+noclip/seed0, HalfCheetah-v5/mix_gate_agent+shift0/seed12")
+    assert cells == [Cell("Walker2d-v5", "mix+noclip", 0), Cell("HalfCheetah-v5", "mix_gate_agent+shift0", 12)]
+    assert [c.key for c in cells] == ["Walker2d-v5/mix+noclip/seed0", "HalfCheetah-v5/mix_gate_agent+shift0/seed12"]
+    for bad in ("Walker2d-v5/mix", "Walker2d-v5/mix/0", "Walker2d-v5/mix/seedX"):
+        with pytest.raises(ValueError, match="is not ENV/CONFIG/seedN"):
+            parse_cells(bad)
+    assert main(["--cells", "Walker2d-v5/mix/seed0,Walker2d-v5/nope/seed1"]) == 2
+    assert "unknown config 'nope'" in capsys.readouterr().err
 
 
 def test_a_torn_last_line_is_ignored_and_never_glued_onto(tmp_path: Path) -> None:
