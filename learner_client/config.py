@@ -20,7 +20,11 @@ almost always positive. Standardised rewards have mean 0, and the models' offset
 Walker2d, Ant, Humanoid, highway-env crashes), a mostly negative reward teaches the agent to end
 its episodes: measured here, Hopper PPO on the unshifted mix reached a true return of 56 where the
 true reward gave 382 at 200k steps. A positive shift means being alive is worth something, as it
-is under all ten environments' own rewards; in the others (no termination) it changes nothing."""
+is under all ten environments' own rewards. In the others (no termination) the shift itself changes
+nothing, but its clip does: every step scored below -2 std pays the same 0, so a policy that drifts
+there has no gradient out. On HalfCheetah-v5 that is where the agent's-items gates' sampled actions
+got stuck, in a tilted pose; without the clip the same config ran level at expert pace
+(``--no-reward-clip``, diagnosis.md H9g)."""
 
 
 LOG_INTERVAL = 2048

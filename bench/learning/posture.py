@@ -6,7 +6,8 @@ pitch and the forward speed from the observation, so a flip (|angle| > 1.6 rad) 
 (a tilted torso at speed 0) tell apart (``diagnosis.md`` H9f). With ``--reward`` it also scores
 every step as the agent was paid in training, by the run's last reward models
 (``reward_models.npz``) under its own combination, gates and shift: the mean learned reward of each
-half, and the share of steps at the clip (``joint + shift < 0``, all paid the same 0).
+half, and the share of steps scored below ``-shift`` std (``-REWARD_SHIFT`` for a run without the
+shift), where the clip pays every step the same 0 (or would have, for a run without it).
 
 Run:  python -m bench.learning.posture --run-dir runs/check/HalfCheetah-v5/mix/seed0 --stochastic --reward
 """
@@ -27,7 +28,7 @@ POSTURE_INDEX = {"HalfCheetah": (1, 8), "Walker2d": (1, 8), "Hopper": (1, 5)}
 
 
 LearnedReward = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-"""``(observations, actions)`` -> the reward paid at each step and whether the clip bound there."""
+"""``(observations, actions)`` -> the reward paid at each step and whether it was scored below the clip."""
 
 
 def replay(
@@ -35,7 +36,7 @@ def replay(
 ) -> list[dict[str, float]]:
     """Per episode: true return, share of steps flipped, mean and largest |torso angle|, mean forward
     speed over each half; with ``learned``, the mean learned reward of each half and the share of
-    steps clipped.
+    steps below the clip.
 
     Raises:
         FileNotFoundError: ``run_dir`` holds no ``config.json`` (or, known environment, no ``agent.zip``).
@@ -59,9 +60,10 @@ def replay(
                    "speed_first_half": float(speeds[:half].mean()),
                    "speed_second_half": float(speeds[half:].mean())}  # fmt: skip
             if learned is not None:
-                paid, clipped = learned(played.observations, played.actions)
-                row |= {"learned_first_half": float(paid[:half].mean()),
-                        "learned_second_half": float(paid[half:].mean()), "clipped": float(clipped.mean())}  # fmt: skip
+                paid, below = learned(played.observations, played.actions)
+                row["learned_first_half"] = float(paid[:half].mean())
+                row["learned_second_half"] = float(paid[half:].mean())
+                row["below_clip"] = float(below.mean())
             rows.append(row)
     return rows
 
@@ -73,7 +75,7 @@ def learned_reward(run_dir: Path) -> LearnedReward:
         FileNotFoundError: the run directory holds no ``reward_models.npz`` (a true-reward run).
     """
     from learner_client.messages import EncoderSpec, load_model_message, snapshot_from
-    from learner_client.reward.joint import JointReward, combine
+    from learner_client.reward.joint import REWARD_SHIFT, JointReward, combine
 
     path = run_dir / "reward_models.npz"
     if not path.is_file():
@@ -91,8 +93,7 @@ def learned_reward(run_dir: Path) -> LearnedReward:
                                      message.stats_count)  # fmt: skip
         z, variance, weights = joint.scored(observations, actions, update=False)
         combined = combine(z, variance, joint.combination, weights)
-        clipped = combined + joint.shift < 0 if joint.shift and joint.clip else np.zeros(len(combined), bool)
-        return joint.shifted(combined), clipped
+        return joint.shifted(combined), combined + (joint.shift or REWARD_SHIFT) < 0
 
     return score
 
@@ -112,13 +113,19 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     learned = learned_reward(args.run_dir) if args.reward else None
+    if learned is not None:
+        from learner_client.config import REWARD_SHIFT
+
+        config = json.loads((args.run_dir / "config.json").read_text())
+        threshold = config["reward_shift"] or REWARD_SHIFT
+        clipped = ", paid 0" if config["reward_shift"] and config.get("reward_clip", True) else ": not clipped here"
     for i, row in enumerate(replay(args.run_dir, args.episodes, not args.stochastic, learned)):
         line = (f"episode {i}: return {row['return']:7.0f}, flipped {row['flipped']:.2f}, |torso angle| mean "
                 f"{row['angle_mean']:.2f} max {row['angle_max']:.2f}, forward speed {row['speed_first_half']:+.1f} "
                 f"then {row['speed_second_half']:+.1f}")  # fmt: skip
         if learned is not None:
             line += (f", learned reward {row['learned_first_half']:+.2f} then {row['learned_second_half']:+.2f}"
-                     f" ({row['clipped']:.0%} of steps clipped)")  # fmt: skip
+                     f" ({row['below_clip']:.1%} of steps below -{threshold:g} std{clipped})")  # fmt: skip
         print(line)
     return 0
 

@@ -95,8 +95,13 @@ class SavedPolicy:
         return int(self.model.num_timesteps)
 
     def play(self, episode: int, deterministic: bool = True) -> Episode:
-        """Episode number ``episode`` (its reset seed: ``EVALUATION_SEED + episode``)."""
+        """Episode number ``episode`` (its reset seed: ``EVALUATION_SEED + episode``; sampled actions
+        draw from torch's generator seeded the same, so a stochastic episode replays too)."""
+        import torch
+
         obs = self.sim.reset(seed=EVALUATION_SEED + episode)
+        if not deterministic:
+            torch.manual_seed(EVALUATION_SEED + episode)
         total, observations, actions, done = 0.0, [], [], False
         while not done:
             action, _ = self.model.predict(self.normalise(obs.astype(np.float32)), deterministic=deterministic)

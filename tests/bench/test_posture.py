@@ -70,7 +70,7 @@ def test_the_learned_reward_pays_each_step_as_training_did_and_counts_the_clip(
     save_model_message(message, run_dir / "reward_models.npz")
     config = json.loads((run_dir / "config.json").read_text())
     rows = replay(run_dir, episodes=1, deterministic=True, learned=learned_reward(run_dir))
-    assert rows[0]["clipped"] == clipped and config["reward_shift"] == 2.0
+    assert rows[0]["below_clip"] == clipped and config["reward_shift"] == 2.0
     with SavedPolicy(run_dir) as policy:
         played = policy.play(0)
     trained = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
@@ -102,3 +102,11 @@ def test_an_environment_without_posture_indices_is_named(tmp_path: Path) -> None
     (tmp_path / "config.json").write_text(json.dumps({"env_id": "Swimmer-v5", "algorithm": "ppo"}))
     with pytest.raises(ValueError, match="no posture indices for Swimmer-v5"):
         replay(tmp_path, episodes=1, deterministic=True)
+
+
+def test_a_stochastic_episode_replays(trained_run: Path) -> None:
+    with SavedPolicy(trained_run) as policy:
+        first, again, other = (policy.play(episode, deterministic=False) for episode in (1, 1, 2))
+    np.testing.assert_array_equal(first.actions, again.actions)
+    assert first.true_return == again.true_return
+    assert not np.array_equal(first.actions[:5], other.actions[:5])
