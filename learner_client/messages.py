@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from common.files import save_npz
-from learner_client.reward.joint import RewardSnapshot
+from learner_client.reward.joint import JointReward, RewardSnapshot
 from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from learner_client.segments import RecordedSegment
 from protocol import FeedbackType
@@ -212,6 +212,14 @@ def snapshot_from(message: ModelMessage, spec: EncoderSpec) -> RewardSnapshot:
     encoder = spec.build()
     encoder.load_state(message.encoder)
     return RewardSnapshot(message.version, TypedRewardNet(models).eval(), encoder, message.trained, message.gates)
+
+
+def publish_message(joint_reward: JointReward, message: ModelMessage, spec: EncoderSpec) -> None:
+    """Score with ``message``'s models from now on, standardised by the statistics they were trained
+    with (a published model, a resumed run's, or a finished run's replayed)."""
+    joint_reward.publish_with_stats(
+        snapshot_from(message, spec), message.stats_mean, message.stats_var, message.stats_count
+    )
 
 
 ToFeedback = NewSegment | StepReached | Stop

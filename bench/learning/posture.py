@@ -27,12 +27,12 @@ POSTURE_INDEX = {"HalfCheetah": (1, 8), "Walker2d": (1, 8), "Hopper": (1, 5)}
 """Per environment family: the observation's (torso pitch, forward speed) indices (positions exclude x)."""
 
 
-LearnedReward = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-"""``(observations, actions)`` -> the reward paid at each step and whether it was scored below the clip."""
+Scored = tuple[np.ndarray, np.ndarray]
+"""Per step: the reward paid, and whether it was scored below the clip."""
 
 
 def replay(
-    run_dir: Path, episodes: int, deterministic: bool, learned: LearnedReward | None = None
+    run_dir: Path, episodes: int, deterministic: bool, learned: Callable[[np.ndarray, np.ndarray], Scored] | None = None
 ) -> list[dict[str, float]]:
     """Per episode: true return, share of steps flipped, mean and largest |torso angle|, mean forward
     speed over each half; with ``learned``, the mean learned reward of each half and the share of
@@ -68,34 +68,49 @@ def replay(
     return rows
 
 
+class LearnedReward:
+    """A run's last published reward models, combined, gated, shifted and clipped as its config says.
+
+    Attributes:
+        threshold: the combined score (in std) below which the clip pays 0: ``-shift``, or
+            ``-REWARD_SHIFT`` for a run without the shift (where the default clip would have).
+        clipped: whether the run was paid 0 there.
+    """
+
+    def __init__(self, run_dir: Path) -> None:
+        from learner_client.messages import load_model_message
+        from learner_client.reward.joint import REWARD_SHIFT, JointReward
+
+        config = json.loads((run_dir / "config.json").read_text())
+        self.message = load_model_message(run_dir / "reward_models.npz")
+        clip = config.get("reward_clip", True)  # runs from before the option were clipped
+        self.joint = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
+                                 config["gate_power"], clip)  # fmt: skip
+        self.threshold = -(self.joint.shift or REWARD_SHIFT)
+        self.clipped = bool(self.joint.shift) and clip
+
+    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> Scored:
+        from learner_client.messages import EncoderSpec, publish_message
+        from learner_client.reward.joint import combine
+
+        if self.joint.snapshot is None:  # built here: the encoder needs the action's width
+            spec = EncoderSpec(observations.shape[1:], actions.reshape(len(actions), -1).shape[1], None)
+            publish_message(self.joint, self.message, spec)
+        z, variance, weights = self.joint.scored(observations, actions, update=False)
+        combined = combine(z, variance, self.joint.combination, weights)
+        return self.joint.shifted(combined), combined < self.threshold
+
+
 def learned_reward(run_dir: Path) -> LearnedReward:
-    """The run's last published reward models, combined, gated and shifted as its config says.
+    """The run's learned reward as training paid it.
 
     Raises:
         FileNotFoundError: the run directory holds no ``reward_models.npz`` (a true-reward run).
     """
-    from learner_client.messages import EncoderSpec, load_model_message, snapshot_from
-    from learner_client.reward.joint import REWARD_SHIFT, JointReward, combine
-
     path = run_dir / "reward_models.npz"
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: a true-reward run has no learned reward to score")
-    config = json.loads((run_dir / "config.json").read_text())
-    message = load_model_message(path)
-    clip = config.get("reward_clip", True)  # runs from before the option were clipped
-    joint = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
-                        config["gate_power"], clip)  # fmt: skip
-
-    def score(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if joint.snapshot is None:  # built here: the encoder needs the action's width
-            spec = EncoderSpec(observations.shape[1:], actions.reshape(len(actions), -1).shape[1], None)
-            joint.publish_with_stats(snapshot_from(message, spec), message.stats_mean, message.stats_var,
-                                     message.stats_count)  # fmt: skip
-        z, variance, weights = joint.scored(observations, actions, update=False)
-        combined = combine(z, variance, joint.combination, weights)
-        return joint.shifted(combined), combined + (joint.shift or REWARD_SHIFT) < 0
-
-    return score
+    return LearnedReward(run_dir)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -113,19 +128,14 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     learned = learned_reward(args.run_dir) if args.reward else None
-    if learned is not None:
-        from learner_client.config import REWARD_SHIFT
-
-        config = json.loads((args.run_dir / "config.json").read_text())
-        threshold = config["reward_shift"] or REWARD_SHIFT
-        clipped = ", paid 0" if config["reward_shift"] and config.get("reward_clip", True) else ": not clipped here"
     for i, row in enumerate(replay(args.run_dir, args.episodes, not args.stochastic, learned)):
         line = (f"episode {i}: return {row['return']:7.0f}, flipped {row['flipped']:.2f}, |torso angle| mean "
                 f"{row['angle_mean']:.2f} max {row['angle_max']:.2f}, forward speed {row['speed_first_half']:+.1f} "
                 f"then {row['speed_second_half']:+.1f}")  # fmt: skip
         if learned is not None:
             line += (f", learned reward {row['learned_first_half']:+.2f} then {row['learned_second_half']:+.2f}"
-                     f" ({row['below_clip']:.1%} of steps below -{threshold:g} std{clipped})")  # fmt: skip
+                     f" ({row['below_clip']:.1%} of steps below {learned.threshold:g} std"
+                     f"{', paid 0' if learned.clipped else ': not clipped here'})")  # fmt: skip
         print(line)
     return 0
 

@@ -62,7 +62,7 @@ def behaviours(run_dir: Path, env_id: str, steps: int) -> dict[str, tuple[np.nda
 
 
 def probe(run_dir: Path, steps: int = 2000) -> str:
-    from learner_client.messages import EncoderSpec, load_model_message, snapshot_from
+    from learner_client.messages import EncoderSpec, load_model_message, publish_message
     from learner_client.reward.joint import Combination, JointReward, combine
 
     config = json.loads((run_dir / "config.json").read_text())
@@ -75,7 +75,7 @@ def probe(run_dir: Path, steps: int = 2000) -> str:
     labels = np.concatenate([[name] * len(d[0]) for name, d in data.items()])
     spec = EncoderSpec(observations.shape[1:], actions.shape[1], None)
     joint = JointReward(Combination.INVERSE_VARIANCE, shift=0.0)
-    joint.publish_with_stats(snapshot_from(message, spec), message.stats_mean, message.stats_var, message.stats_count)
+    publish_message(joint, message, spec)
     z, variance, _ = joint.scored(observations, actions, update=False)
     trained = message.trained
     gates = np.asarray(message.gates) if message.gates is not None else None

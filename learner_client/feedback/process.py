@@ -62,7 +62,7 @@ from learner_client.messages import (
     Stop,
     ToFeedback,
     TypeChoiceMade,
-    snapshot_from,
+    publish_message,
 )
 from learner_client.reward.joint import JointReward
 from learner_client.reward.model import RewardNetConfig
@@ -468,9 +468,7 @@ class FeedbackSide:
 
     def publish(self, message: ModelMessage) -> None:
         """Score with ``message``'s models from now on (also used to restore a resumed run's)."""
-        self.joint_reward.publish_with_stats(
-            snapshot_from(message, self.spec), message.stats_mean, message.stats_var, message.stats_count
-        )
+        publish_message(self.joint_reward, message, self.spec)
         self.last_model = message
 
     def _drain(self) -> int:
