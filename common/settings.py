@@ -41,7 +41,7 @@ class Option:
     show: Callable[[Any], Any] | None = None
     """Turns the value into what a TOML file holds (instead of one derived from the type)."""
     negate: str | None = None
-    """For a bool that defaults to True: the flag that sets it False (e.g. ``--no-progress``)."""
+    """For a bool: the flag that sets it False (e.g. ``--no-progress``); ``flag`` (or ``--field-name``) sets it True."""
     repeat: bool = False
     """A tuple given by repeating the flag (``--connect a --connect b``) instead of commas."""
     hidden: bool = False
@@ -175,10 +175,13 @@ def add_options(
         no_default = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         required = no_default and dest not in defaults
         default = defaults[dest] if dest in defaults else None if required else _default(f)
-        if hint is bool and default is True and opts.negate:
-            off = f"turns off (on by default): {help_text}"
-            group.add_argument(opts.negate, dest=dest, action="store_false", help=off)
-            parser.set_defaults(**{dest: True})
+        if hint is bool and opts.negate:
+            # Both flags, whichever the default: a command that pins either state keeps working when
+            # the default changes (--no-reward-clip did, once the clip went off, diagnosis.md H9g).
+            state = f"{flag} turns on, {opts.negate} off; {'on' if default else 'off'} by default"
+            group.add_argument(flag, opts.negate, dest=dest, action=_Switch, off=opts.negate,
+                               help=f"{help_text} ({state})")  # fmt: skip
+            parser.set_defaults(**{dest: bool(default)})
             continue
         if hint is bool and default is False and not opts.parse:
             group.add_argument(flag, dest=dest, action="store_true", help=help_text)
@@ -214,6 +217,18 @@ def shown_value(f: dataclasses.Field[Any], value: Any) -> str:
     if isinstance(value, dict):
         return ",".join(f"{k}={v}" for k, v in value.items()) or "none"
     return str(value)
+
+
+class _Switch(argparse.Action):
+    """A bool with a flag for each state (``--reward-clip`` / ``--no-reward-clip``): the last one given wins."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, off: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, **kwargs)
+        self.off = off
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:  # fmt: skip
+        setattr(namespace, self.dest, option_string != self.off)
 
 
 class _Repeated(argparse.Action):

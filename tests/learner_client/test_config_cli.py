@@ -121,3 +121,13 @@ def test_a_phase_naming_a_type_the_run_does_not_ask_for_is_refused() -> None:
     with pytest.raises(ValueError, match="--type-phases names types this run does not ask for: \\['description'\\]"):
         validate(config)
     validate(dataclasses.replace(config, feedback_types=(FeedbackType.COMPARISON, FeedbackType.DESCRIPTION)))
+
+
+def test_a_switch_has_a_flag_for_each_state_and_the_last_one_wins() -> None:
+    assert config_from(["--no-reward-clip"]).reward_clip is False
+    assert config_from(["--reward-clip"]).reward_clip is True
+    assert config_from(["--no-reward-clip", "--reward-clip"]).reward_clip is True
+    assert config_from(["--gate-by-validation", "--no-gating"]).gate_by_validation is False
+    clip = next(a for a in parser()._actions if "--reward-clip" in a.option_strings)
+    assert clip.option_strings == ["--reward-clip", "--no-reward-clip"] and clip.help
+    assert "--reward-clip turns on, --no-reward-clip off" in clip.help
