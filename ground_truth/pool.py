@@ -389,7 +389,11 @@ class GroundTruthPool:
             self._local = GroundTruth(env_id, expert_paths, checkpoint_paths, rtol, atol, self._collected)
         else:
             self._executor = self._new_executor()
-        self.info: EnvInfo = self.submit(GroundTruth.info).result()
+        try:
+            self.info: EnvInfo = self.submit(GroundTruth.info).result()  # the workers' start: seconds
+        except BaseException as error:
+            self.close(wait=isinstance(error, Exception))
+            raise
 
     def _new_executor(self) -> ProcessPoolExecutor:
         """A process pool with all its workers starting now: it would start them one at a time,
@@ -570,12 +574,18 @@ class GroundTruthPool:
     def random_rollouts(self, starts: Sequence[SimState], horizon: int, seed: int) -> list[Rollout]:
         return self.start_random_rollouts(starts, horizon, seed)()
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
+        """Stop the workers once the tasks they run now are done, or (``wait`` False: a startup interrupted by a
+        signal, whose results nobody wants) at once: a calibration task is one policy's steps, up to minutes."""
         with self._lock:
             self._closed = True
             executor = self._executor
-        if executor is not None:
-            executor.shutdown(wait=True, cancel_futures=True)
+        if executor is None:
+            return
+        if not wait:
+            for process in list((getattr(executor, "_processes", None) or {}).values()):  # the executor's own table
+                process.terminate()
+        executor.shutdown(wait=True, cancel_futures=True)
 
 
 def _gather(futures: Sequence[Future[list[R]]]) -> Callable[[], list[R]]:

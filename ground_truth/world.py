@@ -111,8 +111,8 @@ class World:
         try:
             calibration, fresh = load_or_build_calibration(config, pool, files, progress)
             world = cls(config, pool, calibration, fresh_calibration=fresh, progress=progress)
-        except BaseException:
-            pool.close()
+        except BaseException as error:
+            pool.close(wait=isinstance(error, Exception))  # interrupted (a signal): no result is wanted
             raise
         if config.blas_threads is not None:
             ThreadpoolController().limit(limits=config.blas_threads)  # process-wide, from now on

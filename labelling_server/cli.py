@@ -47,6 +47,7 @@ from network.answerer import AnswererService, ServiceConfig
 from network.server_cli import (
     EXIT_BAD_ARGUMENTS,
     STOP_POLL_S,
+    ServerStop,
     add_network_arguments,
     add_server_arguments,
     configure_logging,
@@ -125,7 +126,7 @@ def access_of(config: LabellingConfig) -> Access:
     return access
 
 
-def serve(config: LabellingConfig, service_config: ServiceConfig, stop: threading.Event, access: Access) -> None:
+def serve(config: LabellingConfig, service_config: ServiceConfig, stop: ServerStop, access: Access) -> None:
     answerer_id = service_config.answerer_id
     started = time.perf_counter()
     # Every worker process is spawned before the Zenoh session opens: a process forked after it opens can hang.
@@ -161,6 +162,7 @@ def serve(config: LabellingConfig, service_config: ServiceConfig, stop: threadin
                 answerer_id,
             )
             try:
+                stop.serving()
                 while not stop.wait(STOP_POLL_S):
                     pass
             finally:

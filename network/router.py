@@ -13,12 +13,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
 from collections.abc import Sequence
 
 import zenoh
 
-from network.server_cli import STOP_POLL_S, add_zenoh_arguments, configure_logging, run_server
+from network.server_cli import STOP_POLL_S, ServerStop, add_zenoh_arguments, configure_logging, run_server
 from network.zenoh_config import endpoints_of, endpoints_or_default, zenoh_config
 
 log = logging.getLogger("rlhf_router")
@@ -40,9 +39,10 @@ def router_config(args: argparse.Namespace) -> zenoh.Config:
     return zenoh_config("router", listen, args.connect, args.zenoh_config)
 
 
-def serve(config: zenoh.Config, stop: threading.Event) -> None:
+def serve(config: zenoh.Config, stop: ServerStop) -> None:
     with zenoh.open(config) as session:
         log.info("router %s routing on %s", session.info.zid(), endpoints_of(config))
+        stop.serving()
         while not stop.wait(STOP_POLL_S):
             pass
     log.info("stopped")

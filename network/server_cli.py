@@ -28,6 +28,37 @@ wakes, so a long wait would delay the stop by as much."""
 log = logging.getLogger(__name__)
 
 
+class StartupInterrupted(BaseException):
+    """SIGTERM or SIGINT came while the server was starting: the startup unwinds, closing what it started.
+
+    A ``BaseException``, as ``KeyboardInterrupt`` is, so that no ``except Exception`` on the way swallows it."""
+
+
+class ServerStop(threading.Event):
+    """Set by SIGTERM or SIGINT once the server is ``serving()``. Before, a signal raises ``StartupInterrupted``
+    in the main thread instead: a startup (experts, calibration, clusters: minutes on a fresh machine) never
+    looks at the event, and used to go on and serve, stopping only then."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._serving = False
+        self._interrupted = False
+
+    def serving(self) -> None:
+        """The server now stops in order at ``stop.wait``: from here a signal sets the event."""
+        self._serving = True
+
+    def on_signal(self, signum: int, frame: object) -> None:
+        if not self._serving:
+            if self._interrupted:
+                return  # a second Ctrl-C must not break the first one's unwinding
+            self._interrupted = True
+            raise StartupInterrupted(signal.Signals(signum).name)
+        # Never take a lock inside a signal handler: the interrupted main thread may hold the
+        # event's own lock (inside stop.wait), and set() would then deadlock. A thread sets it.
+        threading.Thread(target=self.set, daemon=True).start()
+
+
 def add_server_arguments(parser: argparse.ArgumentParser, *, expert_dir_dest: str) -> None:
     """``--no-experts`` (the same setting as ``--expert-dir none``, stored at ``expert_dir_dest``) and
     ``--log-level``, as both servers take them."""
@@ -92,19 +123,21 @@ def configure_logging(level: str) -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
-def run_server(prog: str, serve: Callable[[threading.Event], None]) -> int:
+def run_server(prog: str, serve: Callable[[ServerStop], None]) -> int:
     """Run ``serve(stop)`` until SIGTERM or SIGINT sets ``stop``; the exit code of how it went.
 
-    ``serve`` raises ``ValueError`` for a bad setting (printed, exit 2) and ``OSError`` or a Zenoh
-    error when it cannot start (logged, exit 3).
+    ``serve`` calls ``stop.serving()`` once it serves; a signal before that stops its startup (exit 0). It
+    raises ``ValueError`` for a bad setting (printed, exit 2) and ``OSError`` or a Zenoh error when it cannot
+    start (logged, exit 3).
     """
-    stop = threading.Event()
+    stop = ServerStop()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        # Never take a lock inside a signal handler: the interrupted main thread may hold the
-        # event's own lock (inside stop.wait), and set() would then deadlock. A thread sets it.
-        signal.signal(sig, lambda *_: threading.Thread(target=stop.set, daemon=True).start())
+        signal.signal(sig, stop.on_signal)
     try:
         serve(stop)
+    except StartupInterrupted as signalled:
+        log.info("%s stopped by %s while starting", prog, signalled)
+        return EXIT_OK
     except ValueError as error:
         print(f"{prog}: {error}", file=sys.stderr)
         return EXIT_BAD_ARGUMENTS

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
 import time
 from collections.abc import Sequence
 
@@ -17,6 +16,7 @@ from network.answerer import AnswererService, ServiceConfig
 from network.server_cli import (
     EXIT_BAD_ARGUMENTS,
     STOP_POLL_S,
+    ServerStop,
     add_network_arguments,
     add_server_arguments,
     configure_logging,
@@ -54,7 +54,7 @@ def configs_from_args(argv: Sequence[str] | None) -> tuple[OracleConfig, Service
     return oracle, service_config_from_args(args, answerer="oracle", listen=DEFAULT_LISTEN), args.log_level
 
 
-def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: threading.Event) -> None:
+def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: ServerStop) -> None:
     """Run the oracle until ``stop`` is set, then shut down in order."""
     started = time.perf_counter()
     # Workers are spawned before the Zenoh session opens: a process forked after it opens can hang.
@@ -79,6 +79,7 @@ def serve(oracle_config: OracleConfig, service_config: ServiceConfig, stop: thre
                 endpoints_of(zenoh_config),
             )
             try:
+                stop.serving()
                 next_save = time.monotonic() + service_config.status_period_s
                 while not stop.wait(STOP_POLL_S):
                     if time.monotonic() >= next_save:
