@@ -11,7 +11,7 @@ from pathlib import Path
 
 from common.settings import option
 from protocol import FeedbackType
-from protocol.kinds import feedback_type_names, parse_feedback_types
+from protocol.kinds import AGENT_SEGMENT_TYPES, feedback_type_names, parse_feedback_types
 
 REWARD_SHIFT = 2.0
 """Added to the joint reward (in standardised units), which is then clipped at 0, so that it is
@@ -235,17 +235,18 @@ class LearnerConfig:
     gate_on_own_items: bool = field(default=True, metadata=option(negate="--gate-on-others-only"))
     """Count a type's own held-out items in its gate (off: it is judged by the other types' feedback only)."""
     gate_types: tuple[FeedbackType, ...] = field(
-        default=tuple(FeedbackType), metadata=option(parse=parse_feedback_types, show=feedback_type_names)
+        default=AGENT_SEGMENT_TYPES, metadata=option(parse=parse_feedback_types, show=feedback_type_names)
     )
-    """The types whose items the gates are measured on, or all. Demonstrations and corrections set an expert's
-    behaviour against the agent's; the other four types' items are about the agent's own segments (diagnosis.md
-    H9e-H9f: better final policies on HalfCheetah-v5 at 500k, lower training returns late in the run, so not the
-    default). A run that asks none of them measures the gates on every type's items."""
+    """The types whose items the gates are measured on, or all: by default the four whose items are about the
+    agent's own segments. Demonstrations and corrections set an expert's behaviour against the agent's, and pass
+    their own items while ranking the agent backwards early on (diagnosis.md H9e-H9g). A run that asks none of the
+    four measures the gates on every type's items."""
     reward_shift: float = REWARD_SHIFT
     """Added to the standardised joint reward (0: off); keeps being alive worth something."""
-    reward_clip: bool = field(default=True, metadata=option(negate="--no-reward-clip"))
-    """Clip the shifted joint reward at 0, so that no step pays less than ending the episode. Every step scored
-    below -shift std then pays the same 0, with nothing to climb out by (diagnosis.md H9g)."""
+    reward_clip: bool = field(default=False, metadata=option(negate="--no-reward-clip"))
+    """Clip the shifted joint reward at 0, so that no step pays less than ending the episode. Off by default: every
+    step scored below -shift std then pays the same 0, with nothing to climb out by, and on HalfCheetah-v5 the agent
+    stuck there (diagnosis.md H9g)."""
     segment_length: int = 50
     """Steps of the recorded segments queries ask about."""
     n_envs: int = 4

@@ -10,17 +10,25 @@ from __future__ import annotations
 from protocol import FeedbackType
 from protocol.kinds import AGENT_SEGMENT_TYPES
 
-BEFORE_H7 = ["--gate-power", "1", "--schedule", "uniform"]
-"""The learner's defaults until H7 (``diagnosis.md``): the diagnosis configs below ran with them,
-and pin them so that their commands still reproduce what they measured."""
+BEFORE_H9G = ["--gate-types", "all", "--reward-clip"]
+"""The learner's defaults until H9g (``diagnosis.md``): gates measured on every type's items, the survival shift
+clipped at 0. The configs of the diagnosis and the grid's cells before it ran with them (its single types as
+``<type>+clip``, ``clip`` being all they change there)."""
+
+BEFORE_H7 = [*BEFORE_H9G, "--gate-power", "1", "--schedule", "uniform"]
+"""The learner's defaults until H7: the diagnosis configs below ran with them, and pin them so that their commands
+still reproduce what they measured."""
 
 CONFIGS: dict[str, list[str]] = {
     "true": ["--reward", "true"],
     **{t.value: ["--types", t.value] for t in FeedbackType},
-    # The learner's defaults: uncertainty type choice, inverse variance, gates to the power 4, a
-    # front-loaded schedule.
+    # The learner's defaults: uncertainty type choice, inverse variance, gates to the power 4 measured on the items
+    # about the agent's own segments, a front-loaded schedule, the survival shift unclipped.
     "mix": ["--types", "all"],
     "mix_mean": ["--types", "all", "--combination", "mean"],
+    # The grid's mix cells until H9g.
+    "mix_before_h9g": ["--types", "all", *BEFORE_H9G],
+    "mix_mean_before_h9g": ["--types", "all", "--combination", "mean", *BEFORE_H9G],
     # The diagnosis (H0-H7), each on the defaults of its time.
     "mix_before_h7": ["--types", "all", *BEFORE_H7],
     "mix_round_robin": ["--types", "all", "--type-choice", "round_robin", *BEFORE_H7],
@@ -42,28 +50,29 @@ CONFIGS: dict[str, list[str]] = {
         *BEFORE_H7,
     ],
     # H6: the early phase, when no type's model ranks the agent yet: front-load the budget.
-    "mix_decreasing": ["--types", "all", "--gate-power", "1", "--schedule", "decreasing"],
+    "mix_decreasing": ["--types", "all", "--gate-power", "1", "--schedule", "decreasing", *BEFORE_H9G],
     # H7: every failing early phase had one type validated far above the rest (demonstrations, ~0.8):
     # give the best-validated types most of the say. With the front-loaded schedule: today's default.
-    "mix_gate4": ["--types", "all", "--gate-power", "4", "--schedule", "uniform"],
-    "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing"],
+    "mix_gate4": ["--types", "all", "--gate-power", "4", "--schedule", "uniform", *BEFORE_H9G],
+    "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing", *BEFORE_H9G],
     # H9: the mix asked descriptions, the best type alone, only their first 8 items on two seeds of
     # three: its gate stayed low because it was not asked. Each trained type keeps 5 % of the items.
-    "mix_floor": ["--types", "all", "--type-floor", "0.05"],
+    "mix_floor": ["--types", "all", "--type-floor", "0.05", *BEFORE_H9G],
     # H9b: what descriptions alone have is the budget? One answered description trains one item per
     # cluster its segment covers (~20): the chooser's score counts that yield per asked item.
-    "mix_yield": ["--types", "all", "--type-yield"],
+    "mix_yield": ["--types", "all", "--type-yield", *BEFORE_H9G],
     # H9c: with the budget to descriptions the mix still lost its early phase to corrections and
     # demonstrations, which validate on their own kind of feedback: H5's gates under today's defaults.
-    "mix_gate_others_h7": ["--types", "all", "--gate-on-others-only"],
+    "mix_gate_others_h7": ["--types", "all", "--gate-on-others-only", *BEFORE_H9G],
     # H9d: demonstrations teach fastest early and plateau, descriptions climb longest. The default
     # mix for the first 20 % of the steps (half the budget), then descriptions only: the bound of
     # what moving the budget between types can give.
-    "mix_then_description": ["--types", "all", "--type-phases", "0.2:description"],
+    "mix_then_description": ["--types", "all", "--type-phases", "0.2:description", *BEFORE_H9G],
     # H9e: demonstrations and corrections validate on expert-against-agent items (their own and each
     # other's) while ranking the agent's own segments backwards early on (H3, H4, H9b): measure every
-    # gate on the four types whose items are about the agent's own segments.
-    "mix_gate_agent": ["--types", "all", "--gate-types", ",".join(AGENT_SEGMENT_TYPES)],
+    # gate on the four types whose items are about the agent's own segments. With the clip of its time; H9g's
+    # mix_gate_agent+noclip is today's default mix.
+    "mix_gate_agent": ["--types", "all", "--gate-types", ",".join(AGENT_SEGMENT_TYPES), "--reward-clip"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 
@@ -73,8 +82,9 @@ PEER = "peer"
 MODIFIERS: dict[str, list[str]] = {
     "shift0": ["--reward-shift", "0"],
     # H9g: the survival shift without its clip at 0 (on HalfCheetah-v5, which never ends an episode,
-    # the same as no shift: the clip is all the shift changes there).
+    # the same as no shift: the clip is all the shift changes there). The default since; "clip" puts it back.
     "noclip": ["--no-reward-clip"],
+    "clip": ["--reward-clip"],
     # H8: disagreement picks the pairs whose preference the masks doubt most, which are near-ties,
     # and the paper's teacher answers near-ties "equal"; the peer's fragments are random.
     "random_segments": ["--segment-choice", "random"],

@@ -26,6 +26,10 @@ import numpy as np
 
 BOOTSTRAP_REPS = 5000
 SINGLE_TYPES = ("rating", "comparison", "demonstration", "correction", "description", "descriptive_preference")
+SINGLE_TYPE_MODIFIERS = ("clip",)
+"""Modifiers that keep a config a single type of the grid: ``<type>+clip`` ran on the learner's clip before H9g."""
+MIX_CONFIGS = ("mix", "mix_before_h9g")
+"""The uncertainty-weighted mixes the targets judge: today's default and the one before H9g, each under its name."""
 FULL_SEEDS = 3
 """Seeds per config the issue's grid asks for: a target judged on fewer is marked "so far"."""
 SPEED_TARGET = 0.8
@@ -35,6 +39,12 @@ PAPER_RANKING = (
 )
 SHORT = {"rating": "rat", "comparison": "cmp", "demonstration": "demo", "correction": "corr", "description": "desc",
          "descriptive_preference": "dpref"}  # fmt: skip
+
+
+def single_type(config: str) -> str | None:
+    """The feedback type ``config`` asks alone (``description+clip``: description), or None."""
+    base, *modifiers = config.split("+")
+    return base if base in SINGLE_TYPES and set(modifiers) <= set(SINGLE_TYPE_MODIFIERS) else None
 
 
 def load_records(results: Path) -> list[dict[str, Any]]:
@@ -188,7 +198,7 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         if cpu:
             lines += ["", "CPU seconds per 1,000 env steps, the agent's process + the feedback process "
                       "(of it reward training, query planning): " + "; ".join(cpu) + "."]  # fmt: skip
-        ranked = sorted((c for c in configs if c in SINGLE_TYPES), key=lambda c: -configs[c]["iqm"])
+        ranked = sorted((c for c in configs if single_type(c)), key=lambda c: -configs[c]["iqm"])
         if ranked:
             lines += ["", "Single types ranked by IQM: " + " > ".join(ranked) + f"; {PAPER_RANKING}."]
     unshifted = without_shift(table)
@@ -255,30 +265,36 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
         if true is None or true["iqm"] <= 0:
             lines.append(f"{env}: no true-reward cell, no ratios.")
             continue
-        singles = {c: configs[c] for c in SINGLE_TYPES if c in configs}
-        mix = configs.get("mix")
+        # The best single type however it ran (with the clip or without): the mix's bar is the higher one.
+        singles = {c: row for c, row in configs.items() if single_type(c)}
+        complete = {single_type(c) for c in singles} == set(SINGLE_TYPES)
+        mixes = {c: configs[c] for c in MIX_CONFIGS if c in configs}
         if singles:
             best = max(singles, key=lambda c: singles[c]["iqm"])
             ratio = singles[best]["iqm"] / true["iqm"]
-            note = _so_far([true, *singles.values()], complete=len(singles) == len(SINGLE_TYPES))
+            note = _so_far([true, *singles.values()], complete=complete)
             lines.append(f"{env}: best single type ({best}) >= 0.8x the true reward's IQM: {_verdict(ratio >= 0.8)}, "
                          f"{_ratio_text(ratio, 0.8)}x{note}.")  # fmt: skip
-            if mix is not None:
-                low, high = singles[best]["ci"]
-                bar = singles[best]["iqm"] - (high - low) / 2
-                note = _so_far([mix, *singles.values()], complete=len(singles) == len(SINGLE_TYPES))
-                lines.append(f"{env}: mix >= best single minus its CI half-width ({bar:.0f}): "
+            low, high = singles[best]["ci"]
+            bar = singles[best]["iqm"] - (high - low) / 2
+            for name, mix in mixes.items():
+                note = _so_far([mix, *singles.values()], complete=complete)
+                lines.append(f"{env}: {name} >= best single minus its CI half-width ({bar:.0f}): "
                              f"{_verdict(mix['iqm'] >= bar)}, {mix['iqm']:.0f}{note}.")  # fmt: skip
-        if mix is not None:
-            near_true.append((env, mix["iqm"] / true["iqm"], _so_far([true, mix])))
-        if "comparison" in configs and "peer" in configs:
-            ours, peer = configs["comparison"], configs["peer"]
-            lines.append(f"{env}: comparison-only >= the peer: {_verdict(ours['iqm'] >= peer['iqm'])}, "
-                         f"{ours['iqm']:.0f} against {peer['iqm']:.0f}{_so_far([ours, peer])}.")  # fmt: skip
-    if near_true:
-        env, ratio, note = max(near_true, key=lambda x: x[1])
-        lines.append(f"mix >= 0.9x the true reward in at least one environment: {_verdict(ratio >= 0.9)}, "
-                     f"{_ratio_text(ratio, 0.9)}x in {env}{note}.")  # fmt: skip
+        for name, mix in mixes.items():
+            near_true.append((env, name, mix["iqm"] / true["iqm"], _so_far([true, mix])))
+        for name in (c for c in configs if single_type(c) == "comparison"):
+            if "peer" in configs:
+                ours, peer = configs[name], configs["peer"]
+                label = "comparison-only" + ("" if name == "comparison" else f" ({name})")
+                lines.append(f"{env}: {label} >= the peer: {_verdict(ours['iqm'] >= peer['iqm'])}, "
+                             f"{ours['iqm']:.0f} against {peer['iqm']:.0f}{_so_far([ours, peer])}.")  # fmt: skip
+    for name in MIX_CONFIGS:
+        ratios = [(env, ratio, note) for env, mix, ratio, note in near_true if mix == name]
+        if ratios:
+            env, ratio, note = max(ratios, key=lambda x: x[1])
+            lines.append(f"{name} >= 0.9x the true reward in at least one environment: {_verdict(ratio >= 0.9)}, "
+                         f"{_ratio_text(ratio, 0.9)}x in {env}{note}.")  # fmt: skip
     paired = [(env, config, ratio) for env, configs in table.items() for config, row in configs.items()
               if config != "true" for ratio in row["speed_ratios"]]  # fmt: skip
     if paired:

@@ -27,7 +27,7 @@ from learner_client.reward.losses import preference_loss, regression_loss, set_v
 from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from learner_client.reward.validation import gates, validation_quality
 from protocol import FeedbackType, Query, Reply
-from protocol.kinds import answered_items
+from protocol.kinds import AGENT_SEGMENT_TYPES, answered_items
 
 log = logging.getLogger(__name__)
 
@@ -55,9 +55,9 @@ class TrainerConfig:
     """Every n-th item of a type is held out for early stopping (once it has 2n items)."""
     gate_on_own_items: bool = True
     """Whether a type's validation gate also counts its own held-out items (``validation_quality``)."""
-    gate_types: tuple[FeedbackType, ...] = tuple(FeedbackType)
-    """The types whose items the gates are measured on (``validation_quality``'s ``on``); a run that asks
-    none of them measures them on every type's items."""
+    gate_types: tuple[FeedbackType, ...] = AGENT_SEGMENT_TYPES
+    """The types whose items the gates are measured on (``validation_quality``'s ``on``; the learner's default);
+    a run that asks none of them measures them on every type's items."""
     seed: int = 0
 
 

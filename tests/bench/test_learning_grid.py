@@ -233,6 +233,18 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     assert "HalfCheetah-v5: mix >= best single minus its CI half-width (700): **met**, 800 (so far)." in lines
     assert "HalfCheetah-v5: comparison-only >= the peer: **missed**, 850 against 900." in lines
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in lines
+    # a type that ran with the clip of before H9g is still a single type: the mix's bar is the best however it ran;
+    # the mix of before H9g is judged beside today's, each under its name
+    table["HalfCheetah-v5"] |= {"description+clip": row(950, 3, (900, 1000)), "comparison+clip": row(950, 3),
+                                "mix_before_h9g": row(600, 3), "comparison+noties": row(2000, 3)}  # fmt: skip
+    lines = targets(table)  # type: ignore[arg-type]
+    assert "HalfCheetah-v5: best single type (description+clip) >= 0.8x the true reward's IQM: **met**, 0.95x (so far)." in lines
+    assert "HalfCheetah-v5: mix >= best single minus its CI half-width (900): **missed**, 800 (so far)." in lines
+    assert "HalfCheetah-v5: mix_before_h9g >= best single minus its CI half-width (900): **missed**, 600 (so far)." in lines
+    assert "HalfCheetah-v5: comparison-only (comparison+clip) >= the peer: **met**, 950 against 900." in lines
+    assert "mix_before_h9g >= 0.9x the true reward in at least one environment: **missed**, 0.60x in HalfCheetah-v5." in lines
+    for name in ("description+clip", "comparison+clip", "mix_before_h9g", "comparison+noties"):
+        del table["HalfCheetah-v5"][name]
     # without the survival shift, beside the same config with it
     table["Walker2d-v5"] = {
         "true": row(1000, 3),
