@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bench.learning import grid
+from bench.learning.report import same_sitting
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "learning" / "check_halfcheetah_300k.jsonl"
 TARGET_RATIO = 0.5
@@ -50,8 +51,9 @@ def verdict(results: Path, env_id: str, seed: int, config: str = "mix") -> tuple
     corr = mix["reward_correlation"].get("segment", 0.0)
     met &= corr > 0
     lines.append(f"held-out per-segment correlation: {corr:.2f} ({'met' if corr > 0 else 'MISSED'}: > 0)")
+    together = "side by side" if same_sitting(mix, true) else "in different sittings: not a speed comparison"
     lines.append(f"items per type: {mix['feedback']}; steps/s {config} {mix['steps_per_s']:.0f}, "
-                 f"true {true['steps_per_s']:.0f} (side by side)")  # fmt: skip
+                 f"true {true['steps_per_s']:.0f} ({together})")  # fmt: skip
     return met, "\n".join(lines)
 
 

@@ -229,8 +229,9 @@ class FeedbackCallback(BaseCallback):
         self.logger.record("learner/wait_s", self.wait_s())
 
     def _log_clipped_share(self) -> None:
-        """``rollout/clipped_share``: of the agent's steps scored since the last row, the share the
-        survival shift's clip paid 0 (a policy stuck where the reward is flat shows here first)."""
+        """``rollout/clipped_share``: of the agent's steps scored since the last row, the share scored below
+        ``-shift`` std, where the survival shift's clip pays (with ``--reward-clip``) or would pay 0 (a clipped
+        policy stuck where the reward is flat shows here first; unclipped, where a clip would bind)."""
         if self.reward_env is None:
             return
         scored, clipped = self.reward_env.scored_steps, self.reward_env.clipped_steps

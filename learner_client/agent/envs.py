@@ -146,8 +146,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         learned_returns: undiscounted returns under the learned reward (as scored at each step) of
             the last ``RETURN_MEMORY`` episodes: beside the true return, it tells a policy that
             exploits the learned reward (learned up, true down) from one that stops learning.
-        scored_steps, clipped_steps: agent steps scored by a model, and of them those the survival
-            shift's clip paid 0 (every pose scored below ``-shift`` std pays the same: no signal).
+        scored_steps, clipped_steps: agent steps scored by a model, and of them those scored below ``-shift``
+            std, which the survival shift's clip pays 0 (every such pose the same: no signal), or would with
+            ``--reward-clip`` (unclipped they pay less than 0: less than ending the episode).
     """
 
     RETURN_MEMORY = 100
@@ -180,7 +181,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.reward_seconds += time.perf_counter() - started
         if self.joint_reward.snapshot is not None:
             self.scored_steps += len(rewards)
-            if self.joint_reward.shift and self.joint_reward.clip:
+            if self.joint_reward.shift:  # clipped, those steps pay exactly 0
                 self.clipped_steps += int(np.count_nonzero(rewards <= 0.0))
         for info, true_reward in zip(infos, true_rewards, strict=True):
             info["true_reward"] = float(true_reward)

@@ -10,10 +10,10 @@ import pytest
 from bench.learning.check import verdict
 
 
-def record(config: str, final: float, training: float, segment: float = 0.5) -> str:
+def record(config: str, final: float, training: float, segment: float = 0.5, sitting: str = "a") -> str:
     return json.dumps({"env": "HalfCheetah-v5", "seed": 0, "config": config, "eval_return_mean": final,
                        "train_final_return": training, "reward_correlation": {"segment": segment},
-                       "feedback": {"comparison": 10}, "steps_per_s": 100.0})  # fmt: skip
+                       "feedback": {"comparison": 10}, "steps_per_s": 100.0, "sitting": sitting})  # fmt: skip
 
 
 def test_a_named_config_is_checked_figure_by_figure(tmp_path: Path) -> None:
@@ -26,7 +26,11 @@ def test_a_named_config_is_checked_figure_by_figure(tmp_path: Path) -> None:
     assert "last 20 training episodes: mix+shift0 1400, true 3000, ratio 0.47 (MISSED" in text
     assert verdict(results, "HalfCheetah-v5", 0)[0] is False  # the default: mix
     results.write_text(record("true", 4000, 3000) + "\n" + record("mix", 3000, 2000) + "\n")
-    assert verdict(results, "HalfCheetah-v5", 0)[0] is True
+    met, text = verdict(results, "HalfCheetah-v5", 0)
+    assert met is True and "steps/s mix 100, true 100 (side by side)" in text
+    # the true reward's run is deterministic and reused: a mix run later is no speed comparison with it
+    results.write_text(record("true", 4000, 3000) + "\n" + record("mix", 3000, 2000, sitting="b") + "\n")
+    assert "(in different sittings: not a speed comparison)" in verdict(results, "HalfCheetah-v5", 0)[1]
 
 
 def test_a_missing_record_is_named(tmp_path: Path) -> None:

@@ -238,11 +238,14 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     table["HalfCheetah-v5"] |= {"description+clip": row(950, 3, (900, 1000)), "comparison+clip": row(950, 3),
                                 "mix_before_h9g": row(600, 3), "comparison+noties": row(2000, 3)}  # fmt: skip
     lines = targets(table)  # type: ignore[arg-type]
-    assert "HalfCheetah-v5: best single type (description+clip) >= 0.8x the true reward's IQM: **met**, 0.95x (so far)." in lines
-    assert "HalfCheetah-v5: mix >= best single minus its CI half-width (900): **missed**, 800 (so far)." in lines
-    assert "HalfCheetah-v5: mix_before_h9g >= best single minus its CI half-width (900): **missed**, 600 (so far)." in lines
+    so_far = " (so far)."
+    best, bar = "best single type (description+clip) >= 0.8x", "best single minus its CI half-width (900)"
+    assert f"HalfCheetah-v5: {best} the true reward's IQM: **met**, 0.95x{so_far}" in lines
+    assert f"HalfCheetah-v5: mix >= {bar}: **missed**, 800{so_far}" in lines
+    assert f"HalfCheetah-v5: mix_before_h9g >= {bar}: **missed**, 600{so_far}" in lines
     assert "HalfCheetah-v5: comparison-only (comparison+clip) >= the peer: **met**, 950 against 900." in lines
-    assert "mix_before_h9g >= 0.9x the true reward in at least one environment: **missed**, 0.60x in HalfCheetah-v5." in lines
+    near_true = "mix_before_h9g >= 0.9x the true reward in at least one environment"
+    assert f"{near_true}: **missed**, 0.60x in HalfCheetah-v5." in lines
     for name in ("description+clip", "comparison+clip", "mix_before_h9g", "comparison+noties"):
         del table["HalfCheetah-v5"][name]
     # without the survival shift, beside the same config with it

@@ -304,13 +304,15 @@ def test_learned_reward_is_zero_before_any_model(hopper_venvs: tuple[DummyVecEnv
     assert env.scored_steps == env.clipped_steps == 0  # the zeros of no model are not the clip's
 
 
-def test_the_steps_the_survival_shifts_clip_pays_nothing_are_counted(
-    hopper_venvs: tuple[DummyVecEnv, DummyVecEnv],
+@pytest.mark.parametrize("clip", [True, False], ids=["clipped", "unclipped"])
+def test_the_steps_the_survival_shifts_clip_pays_or_would_pay_nothing_are_counted(
+    clip: bool, hopper_venvs: tuple[DummyVecEnv, DummyVecEnv]
 ) -> None:
-    """r(s, a) = 3 a[1], shifted by 2 and clipped at 0: every action with a[1] < -2/3 pays 0."""
+    """r(s, a) = 3 a[1], shifted by 2: every action with a[1] < -2/3 is below the clip's 0 (clipped: paid 0;
+    unclipped, the default: paid less than 0, and counted the same, so a run shows where a clip would bind)."""
     weights = np.zeros((1, 11 + 3))
     weights[0, 11 + 1] = 3.0
-    joint_reward = JointReward(shift=2.0)
+    joint_reward = JointReward(shift=2.0, clip=clip)
     joint_reward.publish_with_stats(linear_snapshot({RATING: weights}, 11, 3), np.zeros(1), np.ones(1), count=1e15)
     env = LearnedRewardVecEnv(hopper_venvs[0], joint_reward)
     env.reset()
@@ -319,8 +321,9 @@ def test_the_steps_the_survival_shifts_clip_pays_nothing_are_counted(
     for _ in range(60):
         actions = actions_space.sample()
         _, rewards, _, _ = env.step(actions)
-        np.testing.assert_allclose(rewards, np.maximum(3 * actions[:, 1] + 2, 0), rtol=1e-5, atol=1e-5)
-        below += int(np.count_nonzero(3 * actions[:, 1] + 2 < 0))
+        expected = 3 * actions[:, 1] + 2
+        np.testing.assert_allclose(rewards, np.maximum(expected, 0) if clip else expected, rtol=1e-5, atol=1e-5)
+        below += int(np.count_nonzero(expected < 0))
     assert env.scored_steps == 120 and env.clipped_steps == below and 5 < below < 40
 
 
