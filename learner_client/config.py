@@ -14,17 +14,16 @@ from protocol import FeedbackType
 from protocol.kinds import AGENT_SEGMENT_TYPES, feedback_type_names, parse_feedback_types
 
 REWARD_SHIFT = 2.0
-"""Added to the joint reward (in standardised units), which is then clipped at 0, so that it is
-almost always positive. Standardised rewards have mean 0, and the models' offset is arbitrary
-(Bradley-Terry is shift-invariant). In environments that end an episode on failure (Hopper,
-Walker2d, Ant, Humanoid, highway-env crashes), a mostly negative reward teaches the agent to end
-its episodes: measured here, Hopper PPO on the unshifted mix reached a true return of 56 where the
-true reward gave 382 at 200k steps. A positive shift means being alive is worth something, as it
-is under all ten environments' own rewards. In the others (no termination) the shift itself changes
-nothing, but its clip does: every step scored below -2 std pays the same 0, so a policy that drifts
-there has no gradient out. On HalfCheetah-v5 that is where the agent's-items gates' sampled actions
-got stuck, in a tilted pose; without the clip the same config ran level at expert pace
-(``--no-reward-clip``, diagnosis.md H9g)."""
+"""Added to the joint reward (in standardised units), so that it is almost always positive. Standardised
+rewards have mean 0, and the models' offset is arbitrary (Bradley-Terry is shift-invariant). In environments
+that end an episode on failure (Hopper, Walker2d, Ant, Humanoid, highway-env crashes), a mostly negative reward
+teaches the agent to end its episodes: measured here, Hopper PPO on the unshifted mix reached a true return of 56
+where the true reward gave 382 at 200k steps. A positive shift means being alive is worth something, as it is
+under all ten environments' own rewards. In the others (no termination) the shift changes nothing. It used to be
+clipped at 0 as well (``--reward-clip``), so that no step paid less than dying; but then every step scored below
+-2 std paid the same 0, a policy that drifted there had no gradient out, and on HalfCheetah-v5 the agent's-items
+gates' sampled actions got stuck there in a tilted pose. Unclipped, the same config ran level at expert pace, and
+on Walker2d-v5 no agent learned to fall (diagnosis.md H9g)."""
 
 
 LOG_INTERVAL = 2048
