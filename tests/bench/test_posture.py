@@ -60,28 +60,34 @@ def models(standardised_from: float) -> ModelMessage:
     )  # fmt: skip
 
 
-@pytest.mark.parametrize(("standardised_from", "clipped"), [(-100.0, 0.0), (100.0, 1.0)])
+@pytest.mark.parametrize("reward_clip", [False, True], ids=["unclipped", "clipped"])
+@pytest.mark.parametrize(("standardised_from", "below"), [(-100.0, 0.0), (100.0, 1.0)])
 def test_the_learned_reward_pays_each_step_as_training_did_and_counts_the_clip(
-    trained_run: Path, tmp_path: Path, standardised_from: float, clipped: float
+    trained_run: Path, tmp_path: Path, standardised_from: float, below: float, reward_clip: bool
 ) -> None:
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
     message = models(standardised_from)
     save_model_message(message, run_dir / "reward_models.npz")
     config = json.loads((run_dir / "config.json").read_text())
+    config["reward_clip"] = reward_clip  # as the run was trained
+    (run_dir / "config.json").write_text(json.dumps(config))
     rows = replay(run_dir, episodes=1, deterministic=True, learned=learned_reward(run_dir))
-    assert rows[0]["below_clip"] == clipped and config["reward_shift"] == 2.0
+    assert rows[0]["below_clip"] == below and config["reward_shift"] == 2.0
     with SavedPolicy(run_dir) as policy:
         played = policy.play(0)
     trained = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
-                          config["gate_power"])  # fmt: skip
+                          config["gate_power"], reward_clip)  # fmt: skip
     trained.publish_with_stats(snapshot_from(message, EncoderSpec((11,), 3, None)), message.stats_mean,
                                message.stats_var, message.stats_count)  # fmt: skip
     paid = trained(played.observations, played.actions, update=False)
     half = played.length // 2
     assert rows[0]["learned_first_half"] == pytest.approx(float(paid[:half].mean()), rel=1e-5)
     assert rows[0]["learned_second_half"] == pytest.approx(float(paid[half:].mean()), rel=1e-5)
-    assert (paid == 0).all() if clipped else (paid > 0).all()
+    if not below:
+        assert (paid > 0).all()
+    else:  # every step far below -2 std: the clip pays 0, unclipped each pays its own (negative) score
+        assert (paid == 0).all() if reward_clip else (paid < 0).all() and len(np.unique(paid)) > 1
 
 
 def test_a_true_reward_run_has_no_learned_reward_to_score(
