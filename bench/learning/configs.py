@@ -52,7 +52,7 @@ CONFIGS: dict[str, list[str]] = {
     # H6: the early phase, when no type's model ranks the agent yet: front-load the budget.
     "mix_decreasing": ["--types", "all", "--gate-power", "1", "--schedule", "decreasing", *BEFORE_H9G],
     # H7: every failing early phase had one type validated far above the rest (demonstrations, ~0.8):
-    # give the best-validated types most of the say. With the front-loaded schedule: today's default.
+    # give the best-validated types most of the say. With the front-loaded schedule: the default from H7 on.
     "mix_gate4": ["--types", "all", "--gate-power", "4", "--schedule", "uniform", *BEFORE_H9G],
     "mix_gate4_decreasing": ["--types", "all", "--gate-power", "4", "--schedule", "decreasing", *BEFORE_H9G],
     # H9: the mix asked descriptions, the best type alone, only their first 8 items on two seeds of
