@@ -101,6 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with StopRequest().installed() as stop:  # from here on SIGTERM and SIGINT end the run in order
         try:
             with stop.interrupting():  # nothing to save yet: a signal ends the command at once
+                from learner_client.agent.resume import check_resume
                 from learner_client.agent.run import run_learner  # imports torch and SB3: after argument errors
                 from learner_client.feedback.process import validate
         except StoppedEarly:
@@ -108,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         try:
             validate(config)
+            check_resume(config)  # run_learner checks again; here a refusal is one line and exit code 2
         except ValueError as error:
             print(f"learner-client: {error}", file=sys.stderr)
             return 2

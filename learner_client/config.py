@@ -284,6 +284,10 @@ class LearnerConfig:
     """Steps between checkpoints a crashed or stopped run resumes from."""
     progress_bar: bool = field(default=True, metadata=option(negate="--no-progress"))
     """Show a progress bar."""
+    accept_changed_settings: bool = False
+    """Resume a run directory even with settings that differ from its config.json in what the run learns (by
+    default such a resume is refused: a changed default would otherwise switch a half-trained run silently). The
+    changes are appended to the run's resumes.jsonl."""
 
     def __post_init__(self) -> None:
         if self.log_interval < 1:

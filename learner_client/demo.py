@@ -22,6 +22,7 @@ from pathlib import Path
 from experts.loading import ExpertFiles
 from experts.model_card import ensemble_and_paper_means
 from experts.training import add_demo_expert_arguments, demo_experts
+from learner_client.agent.resume import ChangedSettingsError, check_resume
 from learner_client.agent.run import RunSummary, run_learner
 from learner_client.agent.stopping import StopRequest
 from learner_client.config import LearnerConfig, RewardSource
@@ -123,6 +124,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
+    learned = LearnerConfig(
+        env_id=args.env,
+        total_timesteps=args.timesteps,
+        seed=args.seed,
+        budget=args.budget,
+        run_dir=args.run_dir / "learned",
+        connect=(endpoint,),
+        zenoh_config=args.zenoh_config,
+    )
+    true = replace(learned, reward=RewardSource.TRUE, run_dir=args.run_dir / "true")
+    try:  # before the oracle starts: a run directory from another version's defaults is refused at once
+        for config in (learned, true):
+            check_resume(config)
+    except ChangedSettingsError as error:  # the demo has no --config: a fresh directory is the way on
+        changed = "; ".join(change.describe() for change in error.changes)
+        print(f"learner-demo: {error.run_dir} holds a run with other settings ({changed}): remove {args.run_dir}, "
+              "or pass another --run-dir", file=sys.stderr)  # fmt: skip
+        return 2
     command = oracle_command(
         args.env,
         port=port,
@@ -135,22 +154,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     server = spawn(command)
     try:
         wait_until_answering(endpoint, args.env, process=server)
-        learned = LearnerConfig(
-            env_id=args.env,
-            total_timesteps=args.timesteps,
-            seed=args.seed,
-            budget=args.budget,
-            run_dir=args.run_dir / "learned",
-            connect=(endpoint,),
-            zenoh_config=args.zenoh_config,
-        )
         with StopRequest().installed() as stop:  # Ctrl-C ends a run in order, and the demo with it
             print(f"\nlearner: PPO on {args.env} from feedback of all six types, {args.budget} items")
             learned_summary = run_learner(learned, stop)
             if not stop.requested:
                 print("\nbaseline: the same PPO on the true reward")
-                true_summary = run_learner(replace(learned, reward=RewardSource.TRUE, run_dir=args.run_dir / "true"),
-                                           stop)  # fmt: skip
+                true_summary = run_learner(true, stop)
     finally:
         stopped = stop_and_report(server, "the oracle")
     if stop.requested:

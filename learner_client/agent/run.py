@@ -34,6 +34,7 @@ from experts.recipes import load_recipes
 from learner_client.agent.algorithms import algorithm_class
 from learner_client.agent.callback import FeedbackCallback, HParamValue, RunLog
 from learner_client.agent.envs import LearnedRewardVecEnv, RecordingEnv
+from learner_client.agent.resume import check_resume, record_resume, write_config
 from learner_client.agent.stopping import FEEDBACK_STOP_S, StopRequest
 from learner_client.config import LearnerConfig, RewardSource
 from learner_client.feedback.process import FeedbackSide
@@ -189,7 +190,8 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
     torch.set_num_threads(1)
     run_dir = config.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2, default=str))
+    changes = check_resume(config)  # before anything is written: a refused resume leaves the run as it was
+    write_config(config)
     (run_dir / "config.toml").write_text(settings.to_toml(config))  # learner-client --config reads it back
     learned = config.reward is RewardSource.LEARNED
     joint_reward = JointReward.of(config)
@@ -213,6 +215,7 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
         print(f"resuming {run_dir} at {model.num_timesteps:,} steps")
     else:
         model = algorithm("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **kwargs)
+    record_resume(run_dir, int(model.num_timesteps), changes)
     _keep_earlier_progress(run_dir / "logs")
     model.set_logger(configure(str(run_dir / "logs"), ["csv", "tensorboard"]))
     saver = _Checkpoint(run_dir, config.checkpoint_every, env)

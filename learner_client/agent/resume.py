@@ -1,0 +1,129 @@
+"""A resumed run keeps its own settings: a run directory's ``config.json`` says what the run trained
+with, and a command that would go on with other settings is refused unless it says so.
+
+Why: a resume takes the command's settings, and a default that changed between two versions (the
+validation gates' types and the survival shift's clip did, at H7 and H9g) would silently switch a
+half-trained run to the new one, under the old run's name. What may change freely is how long the
+run goes on and with how much feedback, and where and how it talks to its answerers. A true-reward
+run is defined by its agent alone: the feedback settings do not touch it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from learner_client.config import LearnerConfig, RewardSource
+
+CONFIG_FILE = "config.json"
+STATE_FILES = ("agent.zip", "feedback.sqlite")
+"""A run directory holding either has trained or asked something: its settings are the run's."""
+RESUMES_FILE = "resumes.jsonl"
+"""One line per resume whose settings differed from the run's, appended: what changed and from when."""
+
+FREE_TO_CHANGE = frozenset({
+    "total_timesteps", "budget",  # extend a run
+    "run_dir", "connect", "listen", "mode", "zenoh_config", "namespace", "answerers",  # where its answerers are
+    "query_timeout_s", "query_deadline_s",  # how long it waits for them
+    "log_interval", "checkpoint_every", "progress_bar", "accept_changed_settings",  # what it writes and shows
+})  # fmt: skip
+"""Settings a resume may change without ``--accept-changed-settings``."""
+
+AGENT_SETTINGS = frozenset({"env_id", "algorithm", "seed", "n_envs", "reward"})
+"""All that defines a true-reward run."""
+
+
+@dataclass(frozen=True)
+class SettingChange:
+    name: str
+    run: Any
+    """The run's value, as its ``config.json`` holds it (None with ``recorded`` False)."""
+    now: Any
+    """This command's, the same way."""
+    recorded: bool = True
+    """False: the run's ``config.json`` has no such setting (the run predates it)."""
+
+    def describe(self) -> str:
+        flag = "--" + self.name.replace("_", "-")
+        if not self.recorded:
+            return f"{flag}: not recorded (the run predates it), now {_show(self.now)}"
+        return f"{flag}: the run's {_show(self.run)}, now {_show(self.now)}"
+
+
+class ChangedSettingsError(ValueError):
+    """A resume would change settings that define what the run learns."""
+
+    def __init__(self, run_dir: Path, changes: list[SettingChange]) -> None:
+        self.run_dir, self.changes = run_dir, changes
+        listed = "; ".join(change.describe() for change in changes)
+        super().__init__(
+            f"{run_dir} holds a run with other settings ({listed}). To go on with the run's own settings, pass "
+            f"--config {run_dir / 'config.toml'} (options after it still apply); to go on with these, add "
+            "--accept-changed-settings (the changes are kept in resumes.jsonl); or start a new --run-dir"
+        )
+
+
+def as_json(config: LearnerConfig) -> dict[str, Any]:
+    """The settings as ``config.json`` holds them (enums as their values, paths and tuples as text and lists)."""
+    loaded: dict[str, Any] = json.loads(json.dumps(asdict(config), default=str))
+    return loaded
+
+
+def write_config(config: LearnerConfig) -> None:
+    (config.run_dir / CONFIG_FILE).write_text(json.dumps(asdict(config), indent=2, default=str))
+
+
+def changed_settings(config: LearnerConfig) -> tuple[list[SettingChange], list[SettingChange]]:
+    """This command's settings against those of the run in ``config.run_dir``: (the changes that
+    define what the run learns, the rest). Both empty for a new run (no state, or no ``config.json``)."""
+    saved_file = config.run_dir / CONFIG_FILE
+    if not saved_file.is_file() or not any((config.run_dir / name).exists() for name in STATE_FILES):
+        return [], []
+    saved: dict[str, Any] = json.loads(saved_file.read_text())
+    now = as_json(config)
+    true_run = config.reward is RewardSource.TRUE and saved.get("reward") == RewardSource.TRUE.value
+    defining: list[SettingChange] = []
+    free: list[SettingChange] = []
+    for name, value in now.items():
+        if name in saved and saved[name] == value:
+            continue
+        change = SettingChange(name, saved.get(name), value, recorded=name in saved)
+        free_here = name in FREE_TO_CHANGE or (true_run and name not in AGENT_SETTINGS)
+        (free if free_here or not change.recorded else defining).append(change)
+    return defining, free
+
+
+def check_resume(config: LearnerConfig) -> list[SettingChange]:
+    """Refuse (``ChangedSettingsError``) a resume that would change what the run learns, unless the
+    config accepts it; return every change (to record once the run's step count is known).
+
+    A setting the run's ``config.json`` lacks is not refused (the run predates it, and a new option's
+    default keeps the old behaviour), but it is listed."""
+    defining, free = changed_settings(config)
+    if defining and not config.accept_changed_settings:
+        raise ChangedSettingsError(config.run_dir, defining)
+    return [*defining, *free]
+
+
+def record_resume(run_dir: Path, timesteps: int, changes: list[SettingChange]) -> None:
+    """Append the changes of a resume at ``timesteps`` to the run's ``resumes.jsonl``."""
+    if not changes:
+        return
+    line = {
+        "at_timesteps": timesteps,
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "changes": {c.name: {"run": c.run, "now": c.now, "recorded": c.recorded} for c in changes},
+    }
+    with (run_dir / RESUMES_FILE).open("a") as out:
+        out.write(json.dumps(line, sort_keys=True) + "\n")
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, list):
+        return ",".join(map(str, value)) or "(none)"
+    if isinstance(value, dict):
+        return ",".join(f"{k}={v}" for k, v in value.items()) or "(none)"
+    return str(value)
