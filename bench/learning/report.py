@@ -265,12 +265,22 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
         if true is None or true["iqm"] <= 0:
             lines.append(f"{env}: no true-reward cell, no ratios.")
             continue
-        # The best single type however it ran (with the clip or without): the mix's bar is the higher one.
+        # The best single type however it ran (with the clip or without): the mix's bar is the higher one, among
+        # the rows with the most seeds (a row of one seed has no interval: it would set a bar of its one run).
         singles = {c: row for c, row in configs.items() if single_type(c)}
         complete = {single_type(c) for c in singles} == set(SINGLE_TYPES)
         mixes = {c: configs[c] for c in MIX_CONFIGS if c in configs}
         if singles:
-            best = max(singles, key=lambda c: singles[c]["iqm"])
+            enough = min(FULL_SEEDS, max(len(row["seeds"]) for row in singles.values()))
+            eligible = {c: row for c, row in singles.items() if len(row["seeds"]) >= enough}
+            best = max(eligible, key=lambda c: eligible[c]["iqm"])
+            fewer = sorted((c for c in singles if c not in eligible and singles[c]["iqm"] > eligible[best]["iqm"]),
+                           key=lambda c: -singles[c]["iqm"])  # fmt: skip
+            for name in fewer:
+                seeds = len(singles[name]["seeds"])
+                lines.append(f"{env}: {name} is above {best} ({singles[name]['iqm']:.0f} against "
+                             f"{eligible[best]['iqm']:.0f}) on {seeds} seed{'s' if seeds != 1 else ''}, fewer than "
+                             f"{enough}: not the bar yet.")  # fmt: skip
             ratio = singles[best]["iqm"] / true["iqm"]
             note = _so_far([true, *singles.values()], complete=complete)
             lines.append(f"{env}: best single type ({best}) >= 0.8x the true reward's IQM: {_verdict(ratio >= 0.8)}, "

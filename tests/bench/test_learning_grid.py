@@ -246,7 +246,13 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     assert "HalfCheetah-v5: comparison-only (comparison+clip) >= the peer: **met**, 950 against 900." in lines
     near_true = "mix_before_h9g >= 0.9x the true reward in at least one environment"
     assert f"{near_true}: **missed**, 0.60x in HalfCheetah-v5." in lines
-    for name in ("description+clip", "comparison+clip", "mix_before_h9g", "comparison+noties"):
+    # a single type with fewer seeds than the best is not the bar yet, and says so
+    table["HalfCheetah-v5"]["description"] = row(1200, 1)
+    lines = targets(table)  # type: ignore[arg-type]
+    assert f"HalfCheetah-v5: mix >= {bar}: **missed**, 800{so_far}" in lines
+    assert "HalfCheetah-v5: description is above description+clip (1200 against 950) on 1 seed, fewer than 3: not " \
+           "the bar yet." in lines  # fmt: skip
+    for name in ("description", "description+clip", "comparison+clip", "mix_before_h9g", "comparison+noties"):
         del table["HalfCheetah-v5"][name]
     # without the survival shift, beside the same config with it
     table["Walker2d-v5"] = {
