@@ -73,6 +73,9 @@ CONFIGS: dict[str, list[str]] = {
     # gate on the four types whose items are about the agent's own segments. With the clip of its time; H9g's
     # mix_gate_agent+noclip is today's default mix.
     "mix_gate_agent": ["--types", "all", "--gate-types", ",".join(AGENT_SEGMENT_TYPES), "--reward-clip"],
+    # H9h: on Walker2d-v5 the mix runs that gave demonstrations and corrections more than their first items
+    # ended lower (19 runs of every gate setting: median 872 against 1,391). Today's mix without those two types.
+    "mix_agent_types": ["--types", ",".join(AGENT_SEGMENT_TYPES)],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 
