@@ -125,6 +125,7 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, An
             "seeds": sorted({r["seed"] for r in group}),
             "runs": len(group),  # more than the seeds where a seed was run again (the IQM counts every run)
             "returns": returns,
+            "by_seed": [(r["seed"], r["eval_return_mean"]) for r in group],
             "iqm": iqm,
             "ci": (low, high),
             "steps_per_s": float(np.mean([r["steps_per_s"] for r in group])),
@@ -138,6 +139,24 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, An
             "cpu_per_kstep": _cpu_per_kstep(group),
         }
     return table
+
+
+def true_iqm(true: dict[str, Any], row: dict[str, Any]) -> float:
+    """The true reward's IQM over the seeds ``row`` has (a config run on seeds 0-2 against the true
+    reward's 0-2, not its 0-3), or over all of its runs where it has none of them."""
+    seeds = set(row.get("seeds", ()))
+    returns = [value for seed, value in true.get("by_seed", ()) if seed in seeds]
+    if not returns or len(returns) == len(true.get("by_seed", ())):
+        return float(true["iqm"])
+    return iqm_with_interval(returns)[0]
+
+
+def _ratio(row: dict[str, Any], true: dict[str, Any] | None) -> float | None:
+    """``row``'s IQM over the true reward's on the same seeds (None without a positive one)."""
+    if not true:
+        return None
+    reference = true_iqm(true, row)
+    return row["iqm"] / reference if reference > 0 else None
 
 
 def _cpu_per_kstep(group: list[dict[str, Any]]) -> dict[str, float]:
@@ -169,7 +188,8 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         f"with a 95 % stratified-bootstrap interval (rliable, {BOOTSTRAP_REPS} reps). Steps/s: the agent's env "
         "steps per second; in brackets, over the true-reward cell of the same sitting (side by side, or one "
         "after the other in one run of the driver), the mean over the cells that had one and how many did. "
-        "Items: training items per type (a description gives one per cluster it covers)."
+        "Items: training items per type (a description gives one per cluster it covers). / true: over the true "
+        "reward's IQM on the seeds the config has."
     )
     for env, configs in table.items():
         refs = reference_returns(env)
@@ -182,7 +202,7 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         lines.append(header)
         lines.append("|---|---|---|---|---|---|---|---|")
         for config, row in configs.items():
-            ratio = f"{row['iqm'] / true['iqm']:.2f}" if true and true["iqm"] > 0 else "-"
+            ratio = "-" if (x := _ratio(row, true)) is None else f"{x:.2f}"
             speed = f"{row['steps_per_s']:.0f}"
             if row["speed_ratios"] and config != "true":
                 speed += f" ({np.mean(row['speed_ratios']):.2f}, {len(row['speed_ratios'])} of {row['runs']})"
@@ -230,7 +250,7 @@ def without_shift(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
 
 
 def _with_ratio(row: dict[str, Any], true: dict[str, Any] | None) -> str:
-    ratio = f", {row['iqm'] / true['iqm']:.2f}x true" if true and true["iqm"] > 0 else ""
+    ratio = "" if (x := _ratio(row, true)) is None else f", {x:.2f}x true"
     seeds = len(row["seeds"])
     return f"{row['iqm']:.0f} ({seeds} seed{'s' if seeds != 1 else ''}{ratio})"
 
@@ -281,7 +301,7 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
                 lines.append(f"{env}: {name} is above {best} ({singles[name]['iqm']:.0f} against "
                              f"{eligible[best]['iqm']:.0f}) on {seeds} seed{'s' if seeds != 1 else ''}, fewer than "
                              f"{enough}: not the bar yet.")  # fmt: skip
-            ratio = singles[best]["iqm"] / true["iqm"]
+            ratio = _ratio(singles[best], true) or 0.0
             note = _so_far([true, *singles.values()], complete=complete)
             lines.append(f"{env}: best single type ({best}) >= 0.8x the true reward's IQM: {_verdict(ratio >= 0.8)}, "
                          f"{_ratio_text(ratio, 0.8)}x{note}.")  # fmt: skip
@@ -292,7 +312,7 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
                 lines.append(f"{env}: {name} >= best single minus its CI half-width ({bar:.0f}): "
                              f"{_verdict(mix['iqm'] >= bar)}, {mix['iqm']:.0f}{note}.")  # fmt: skip
         for name, mix in mixes.items():
-            near_true.append((env, name, mix["iqm"] / true["iqm"], _so_far([true, mix])))
+            near_true.append((env, name, _ratio(mix, true) or 0.0, _so_far([true, mix])))
         for name in (c for c in configs if single_type(c) == "comparison"):
             if "peer" in configs:
                 ours, peer = configs[name], configs["peer"]

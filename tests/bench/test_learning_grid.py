@@ -266,6 +266,16 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
         "Walker2d-v5 comparison: without the shift 5 (1 seed, 0.01x true), with it not recorded.",
     ]
     del table["Walker2d-v5"]
+    # against the true reward on the seeds the config has: a fourth true seed does not move a three-seed ratio
+    from bench.learning.report import true_iqm
+
+    table["HalfCheetah-v5"]["true"] = {**row(2000, 4), "by_seed": [(0, 1000.0), (1, 1000.0), (2, 1000.0), (3, 5000.0)]}
+    assert true_iqm(table["HalfCheetah-v5"]["true"], row(900, 3)) == 1000.0
+    assert true_iqm(table["HalfCheetah-v5"]["true"], row(900, 4)) == 2000.0  # all its seeds: its own IQM
+    assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in targets(
+        table  # type: ignore[arg-type]
+    )
+    table["HalfCheetah-v5"]["true"] = row(1000, 3)
     # a miss that two decimals would round up to the bar shows a third
     table["HalfCheetah-v5"]["mix"] = row(896, 3)
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.896x in HalfCheetah-v5." in targets(
