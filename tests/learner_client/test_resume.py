@@ -101,7 +101,8 @@ def test_the_command_refuses_in_one_line_and_leaves_the_run_as_it_was(tmp_path: 
     assert refused.stderr.startswith("learner-client: ") and "--seed: the run's 3, now 4" in refused.stderr
     assert "Traceback" not in refused.stderr
     assert (run_dir / "config.json").read_text() == saved
-    resumed = run_learner(run_dir, "--reward", "true", "--timesteps", "1024", "--seed", "4", "--accept-changed-settings")
+    accepted = ("--reward", "true", "--timesteps", "1024", "--seed", "4", "--accept-changed-settings")
+    resumed = run_learner(run_dir, *accepted)
     assert "resuming" in resumed.stdout
     (line,) = (run_dir / RESUMES_FILE).read_text().splitlines()
     assert json.loads(line)["changes"]["seed"] == {"run": 3, "now": 4, "recorded": True}
