@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from learner_client.agent.run import RunSummary
 from learner_client.demo import ReferenceReturns, reference_returns, summary_text
 
@@ -67,3 +69,21 @@ def test_a_run_resumed_already_finished_says_so_instead_of_a_speed() -> None:
     assert "60,000 steps (already trained: nothing left to time), final true return 812.3" in text
     assert "steps/s ratio: n/a (a run had already finished here: remove its directory to time it again)" in text
     assert "nan" not in text
+
+
+def test_a_run_directory_of_other_settings_is_refused_before_the_oracle_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from learner_client.agent.resume import write_config
+    from learner_client.config import LearnerConfig
+    from learner_client.demo import main
+
+    earlier = LearnerConfig(env_id="Walker2d-v5", run_dir=tmp_path / "learned", reward_clip=True)  # before H9g
+    earlier.run_dir.mkdir(parents=True)
+    write_config(earlier)
+    (earlier.run_dir / "feedback.sqlite").touch()
+    assert main(["--run-dir", str(tmp_path)]) == 2
+    captured = capsys.readouterr()
+    assert "--reward-clip: the run's True, now False" in captured.err
+    assert f"remove {tmp_path}, or pass another --run-dir" in captured.err
+    assert "starting the oracle" not in captured.out
