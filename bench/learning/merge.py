@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.learning.grid import append_result
+from bench.learning.grid import Cell, append_result
 
 OWN_FIELDS = ("key", "run", "note")
 """What a merge may set on a record: left out when telling whether two records are the same run."""
@@ -58,7 +58,7 @@ def read_records(path: Path) -> Iterator[dict[str, Any]]:
 
 def cell_key(record: dict[str, Any]) -> str:
     """The record's cell (``ENV/CONFIG/seedN``), whichever run of it the record is."""
-    return f"{record['env']}/{record['config']}/seed{record['seed']}"
+    return Cell(record["env"], record["config"], int(record["seed"])).key
 
 
 def _run_itself(record: dict[str, Any]) -> dict[str, Any]:
