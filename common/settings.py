@@ -143,6 +143,13 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def flag_of(cls: type, name: str) -> str:
+    """The command-line flag of field ``name`` of ``cls`` (its own ``flag``, else ``--field-name``)."""
+    found = next((f for f in dataclasses.fields(cls) if f.name == name), None)
+    own = _options(found).flag if found is not None else None
+    return own or _flag(name)
+
+
 def _dest(prefix: str, name: str) -> str:
     return f"{prefix}{name}"
 

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from common import settings
 from learner_client.config import LearnerConfig, RewardSource
 
 CONFIG_FILE = "config.json"
@@ -47,7 +48,7 @@ class SettingChange:
     """False: the run's ``config.json`` has no such setting (the run predates it)."""
 
     def describe(self) -> str:
-        flag = "--" + self.name.replace("_", "-")
+        flag = settings.flag_of(LearnerConfig, self.name)
         if not self.recorded:
             return f"{flag}: not recorded (the run predates it), now {_show(self.now)}"
         return f"{flag}: the run's {_show(self.run)}, now {_show(self.now)}"

@@ -51,6 +51,8 @@ def test_length_budget_and_address_may_change_and_are_listed(tmp_path: Path) -> 
     changes = check_resume(later)
     assert {c.name for c in changes} == {"total_timesteps", "budget", "connect", "progress_bar"}
     assert check_resume(run) == []
+    (change,) = check_resume(replace(run, total_timesteps=7))
+    assert change.describe() == "--timesteps: the run's 100000, now 7"  # the option's own flag
 
 
 def test_accepted_changes_are_returned_and_recorded(tmp_path: Path) -> None:
