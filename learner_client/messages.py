@@ -98,6 +98,7 @@ class TypeChoiceMade:
         weights: what multiplied each uncertainty in its score (its gate over its cost; under mix, its
             draw probability; none under round robin and random).
         scores: uncertainty x weight (the uncertainty choice: the highest is chosen).
+        progress: the part of each weight that is the type's progress factor (``--type-progress``).
     """
 
     step: int
@@ -107,6 +108,7 @@ class TypeChoiceMade:
     uncertainties: dict[str, float] = field(default_factory=dict)
     weights: dict[str, float] = field(default_factory=dict)
     scores: dict[str, float] = field(default_factory=dict)
+    progress: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass

@@ -76,6 +76,9 @@ CONFIGS: dict[str, list[str]] = {
     # H9h: on Walker2d-v5 the mix runs that gave demonstrations and corrections more than their first items
     # ended lower (19 runs of every gate setting: median 872 against 1,391). Today's mix without those two types.
     "mix_agent_types": ["--types", ",".join(AGENT_SEGMENT_TYPES)],
+    # H9i: keep all six, but weigh each type by how far its uncertainty fell while it was asked (measured on
+    # fixed segments): a type whose answers do not lower it, as corrections' did not there, stops taking the budget.
+    "mix_progress": ["--types", "all", "--type-progress"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""
 

@@ -271,8 +271,9 @@ class FeedbackCallback(BaseCallback):
 
 class ChoiceLog:
     """Every type choice as a row of a CSV: the step, the type chosen, its items and why, and each
-    type's uncertainty, weight and score (empty where the strategy has none). Appended to, so a
-    resumed run continues the same file.
+    type's uncertainty, weight, score and progress factor (empty where the strategy has none).
+    Appended to, so a resumed run continues the same file, under its header (a file begun before the
+    progress columns keeps its columns).
 
     Args:
         path: the CSV (its header is written when it is new).
@@ -282,16 +283,23 @@ class ChoiceLog:
     def __init__(self, path: Path, types: Sequence[str]) -> None:
         self.path, self.types = path, list(types)
         self.columns = ["step", "chosen", "items", "reason"] + [
-            f"{prefix}_{t}" for t in self.types for prefix in ("uncertainty", "weight", "score")
+            f"{prefix}_{t}" for t in self.types for prefix in ("uncertainty", "weight", "score", "progress")
         ]
 
     def append(self, choices: Sequence[TypeChoiceMade]) -> None:
         new = not self.path.is_file() or self.path.stat().st_size == 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        columns = self.columns
+        if not new:
+            with self.path.open(newline="") as file:
+                columns = next(csv.reader(file), self.columns)
         with self.path.open("a", newline="") as file:
-            writer = csv.writer(file)
+            writer = csv.DictWriter(file, columns, extrasaction="ignore")
             if new:
-                writer.writerow(self.columns)
+                writer.writeheader()
             for c in choices:
-                per_type = [values.get(t, "") for t in self.types for values in (c.uncertainties, c.weights, c.scores)]
-                writer.writerow([c.step, c.chosen, c.items, c.reason, *per_type])
+                row: dict[str, object] = {"step": c.step, "chosen": c.chosen, "items": c.items, "reason": c.reason}
+                for prefix, values in [("uncertainty", c.uncertainties), ("weight", c.weights), ("score", c.scores),
+                                       ("progress", c.progress)]:  # fmt: skip
+                    row.update({f"{prefix}_{t}": v for t, v in values.items()})
+                writer.writerow(row)

@@ -25,6 +25,7 @@ from learner_client.feedback.selection import (
     SegmentChoice,
     TypeChooser,
     TypeDecision,
+    UncertaintyProgress,
     build_query,
     select_items,
     type_uncertainties,
@@ -68,6 +69,7 @@ class QueryPlanner:
             ``yields``), for a chooser that scores per asked item (None: not counted).
         phases: which types may be asked from which fraction of the schedule's steps on (none:
             all of the chooser's types throughout).
+        progress: weighs each type by how far its uncertainty fell while it was asked (None: not).
     """
 
     def __init__(
@@ -85,11 +87,12 @@ class QueryPlanner:
         seed: int = 0,
         yields: Callable[[], Mapping[FeedbackType, float]] | None = None,
         phases: Sequence[TypePhase] = (),
+        progress: UncertaintyProgress | None = None,
     ) -> None:
         self.env_id, self.pool, self.schedule, self.chooser = env_id, pool, schedule, chooser
         self.segment_choice, self.items_per_query, self.max_in_flight = segment_choice, items_per_query, max_in_flight
         self.dispatcher, self.joint_reward, self.yields = dispatcher, joint_reward, yields
-        self.phases = tuple(phases)
+        self.phases, self.progress = tuple(phases), progress
         self.asked_per_type: dict[FeedbackType, int] = dict.fromkeys(chooser.types, 0)
         self.planned: deque[PlannedQuery] = deque(maxlen=10_000)
         """The queries sent and their type choices, oldest first, until taken (``take_planned``)."""
@@ -189,7 +192,14 @@ class QueryPlanner:
                 if asked and not np.isfinite(uncertainties.get(asked_type, np.inf)):
                     uncertainties[asked_type] = 0.0
             yields = None if self.yields is None else self.yields()
-            feedback_type = self.chooser.choose(uncertainties, available, self._gates(), self.asked_per_type, yields)
+            progress = None
+            if self.progress is not None:
+                progress = self.progress.factors(
+                    self.joint_reward, candidates[-64:], uncertainties, self.asked_per_type, self._cache
+                )
+            feedback_type = self.chooser.choose(
+                uncertainties, available, self._gates(), self.asked_per_type, yields, progress
+            )
             if feedback_type is None:
                 break  # no live answerer serves any of our types (yet)
             n = min(self.items_per_query, shortfall)

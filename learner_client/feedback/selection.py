@@ -6,7 +6,9 @@ std, so ratings (MSE onto [-1, 1]) and preferences (Bradley-Terry utilities) are
 scale (the authors compared raw uncertainties across types). A type with no model yet is asked
 first. An optional cost per type divides its score (a demonstration costs a person more than a
 rating); optionally its yield, the training items one answered item gives (a description labels
-every cluster its segment covers), multiplies it.
+every cluster its segment covers), multiplies it; optionally its progress, how far its uncertainty
+fell while it was asked (``UncertaintyProgress``): a type whose answers do not lower it stops
+taking the budget.
 
 Segments: random, or ensemble disagreement within the chosen type's model (spread of the predicted
 segment return for single-segment types, of the preference probability for pairs), among a random
@@ -38,6 +40,14 @@ from protocol.kinds import KINDS
 GATE_FLOOR = 0.05
 """Least weight of a type's uncertainty in the choice: a type whose model does not validate yet
 (too few items, say) is still asked once the others are well known."""
+
+PROGRESS_FLOOR = 0.1
+"""Least progress factor: a type whose uncertainty stopped falling is still asked once every other
+type's score is ten times lower (new behaviour may give it something to learn again)."""
+
+PROGRESS_MIN_ITEMS = 32
+"""Items a type must have been asked since a reference before its progress is measured from it: four
+queries, so that the first answers after a reference do not decide the factor alone."""
 
 
 class PredictionCache:
@@ -92,6 +102,77 @@ def type_uncertainties(
     return result
 
 
+@dataclass(frozen=True)
+class ProgressReference:
+    """A type's uncertainty on fixed segments when it had been asked ``asked`` items."""
+
+    asked: int
+    segments: tuple[RecordedSegment, ...]
+    uncertainty: float
+
+
+class UncertaintyProgress:
+    """How far each type's uncertainty fell while it was asked, as a factor in [``PROGRESS_FLOOR``, 1].
+
+    An ensemble's spread falls about as 1 / sqrt(items) while its items inform it, so a type asked ``n``
+    items since a reference at ``n_ref`` should be at ``sqrt(n_ref / n)`` of its uncertainty then. The factor
+    is the share of that fall it achieved: 1 where it fell at least that fast, the floor where it did not
+    fall. Each reference keeps the segments it was measured on, and the fall is measured on those same
+    segments: on the agent's latest ones every type's uncertainty rises while the agent changes
+    (HalfCheetah-v5, 0-30k steps: descriptions' from 2.05 to 2.48 while they took the budget). A type gets a
+    new reference each time its items double, and is measured from the latest one with at most a quarter of
+    its items (and ``PROGRESS_MIN_ITEMS`` back): an expected fall of at least half, which one model's noise
+    does not fake (from half the items, 29 %, the factor of a 30k-step Walker2d-v5 run swung between the
+    floor and 1 from one publication to the next). None yet (a young type, or right after a resume): 1.
+
+    Demonstrations and corrections set an expert's behaviour against the agent's: their answers need not
+    lower their masks' disagreement on the agent's segments, and without this they kept the budget once they
+    led (diagnosis.md, H9h: corrections took 1,251 of 1,451 scored items, their uncertainty flat at ~0.70).
+    """
+
+    def __init__(self) -> None:
+        self.references: dict[FeedbackType, list[ProgressReference]] = {}
+
+    def factors(
+        self,
+        joint_reward: JointReward,
+        candidates: Sequence[RecordedSegment],
+        uncertainties: Mapping[FeedbackType, float],
+        asked: Mapping[FeedbackType, int],
+        cache: PredictionCache | None = None,
+    ) -> dict[FeedbackType, float]:
+        """Each type's factor now (``uncertainties``: ``type_uncertainties`` on ``candidates``, which
+        become a type's new reference when its items have doubled)."""
+        result = {}
+        for feedback_type, uncertainty in uncertainties.items():
+            n = asked.get(feedback_type, 0)
+            references = self.references.setdefault(feedback_type, [])
+            result[feedback_type] = self._factor(joint_reward, feedback_type, n, references, cache)
+            fresh = not references or n >= 2 * references[-1].asked
+            if fresh and n > 0 and candidates and np.isfinite(uncertainty) and uncertainty > 0:
+                references.append(ProgressReference(n, tuple(candidates), float(uncertainty)))
+        return result
+
+    @staticmethod
+    def _factor(
+        joint_reward: JointReward,
+        feedback_type: FeedbackType,
+        asked: int,
+        references: Sequence[ProgressReference],
+        cache: PredictionCache | None,
+    ) -> float:
+        usable = [r for r in references if r.asked <= min(asked / 4, asked - PROGRESS_MIN_ITEMS)]
+        if not usable:
+            return 1.0
+        reference = usable[-1]
+        now = type_uncertainties(joint_reward, reference.segments, (feedback_type,), cache)[feedback_type]
+        if not np.isfinite(now):
+            return 1.0  # no model of this type in this snapshot (a publication racing the read)
+        expected_fall = 1.0 - np.sqrt(reference.asked / asked)
+        fall = 1.0 - now / reference.uncertainty
+        return float(np.clip(fall / expected_fall, PROGRESS_FLOOR, 1.0))
+
+
 def _score_with_one_model(
     joint_reward: JointReward, segments: Sequence[RecordedSegment], cache: PredictionCache, tries: int = 3
 ) -> tuple[RewardSnapshot, np.ndarray, tuple[np.ndarray, np.ndarray]] | None:
@@ -120,9 +201,11 @@ class TypeDecision:
             ``in turn`` (round robin), ``drawn`` (random, mix).
         uncertainties: each available type's uncertainty as given (inf: no model yet).
         weights: what each available type's uncertainty was multiplied by in its score (its gate,
-            at least ``GATE_FLOOR``, times its yield where counted, over its cost); under ``mix``,
-            its draw probability; empty for round robin and random.
+            at least ``GATE_FLOOR``, times its yield and its progress where counted, over its cost);
+            under ``mix``, its draw probability; empty for round robin and random.
         scores: uncertainty x weight of each available type (``uncertainty`` strategy only).
+        progress: each available type's progress factor, where measured (``UncertaintyProgress``; part
+            of its weight).
     """
 
     chosen: FeedbackType
@@ -131,6 +214,7 @@ class TypeDecision:
     uncertainties: dict[FeedbackType, float] = field(default_factory=dict)
     weights: dict[FeedbackType, float] = field(default_factory=dict)
     scores: dict[FeedbackType, float] = field(default_factory=dict)
+    progress: dict[FeedbackType, float] = field(default_factory=dict)
 
 
 class TypeChooser:
@@ -142,6 +226,7 @@ class TypeChooser:
         mix: weights per type for ``mix`` (missing types weigh 0).
         costs: cost per type for ``uncertainty`` (default 1).
         seed: for the random choices.
+        floor: each trained type's least share of the asked items (``uncertainty``; 0: none).
 
     Raises:
         ValueError: no types or a repeated one, a cost that is not positive and finite, or (``mix``)
@@ -188,6 +273,7 @@ class TypeChooser:
         gates: Mapping[FeedbackType, float] | None = None,
         asked: Mapping[FeedbackType, int] | None = None,
         yields: Mapping[FeedbackType, float] | None = None,
+        progress: Mapping[FeedbackType, float] | None = None,
     ) -> FeedbackType | None:
         """The next type (``uncertainties`` from ``type_uncertainties``, for that strategy), among
         the ``available`` ones (those a live answerer serves; default all); None if none is.
@@ -205,8 +291,11 @@ class TypeChooser:
         With ``yields`` (training items per answered item, per type; 1 where missing), the score
         is per asked item: a type whose one item labels many (descriptions: one per cluster its
         segment covers) removes that much more of its uncertainty (diagnosis.md, H9).
+
+        With ``progress`` (each type's ``UncertaintyProgress`` factor; 1 where missing), the score is
+        also times how far the type's uncertainty fell while it was asked.
         """
-        self.last = self._decide(uncertainties, available, gates, asked or {}, yields or {})
+        self.last = self._decide(uncertainties, available, gates, asked or {}, yields or {}, progress or {})
         return None if self.last is None else self.last.chosen
 
     def _decide(
@@ -216,6 +305,7 @@ class TypeChooser:
         gates: Mapping[FeedbackType, float] | None,
         asked: Mapping[FeedbackType, int],
         yields: Mapping[FeedbackType, float],
+        progress: Mapping[FeedbackType, float],
     ) -> TypeDecision | None:
         types = self.types if available is None else tuple(t for t in self.types if t in available)
         if not types:
@@ -238,7 +328,7 @@ class TypeChooser:
         if uncertainties is None:
             raise ValueError("the uncertainty strategy needs the types' uncertainties")
         gate = {t: 1.0 if gates is None else max(float(gates.get(t, 1.0)), GATE_FLOOR) for t in types}
-        factors = {t: gate[t] * float(yields.get(t, 1.0)) / self.costs[t] for t in types}
+        factors = {t: gate[t] * float(yields.get(t, 1.0)) * float(progress.get(t, 1.0)) / self.costs[t] for t in types}
         untrained = [t for t in types if not np.isfinite(given[t])]
         if untrained:  # a type with no model yet: ask it first, in turn
             chosen = untrained[self._turn % len(untrained)]
@@ -250,7 +340,9 @@ class TypeChooser:
             chosen = min(below, key=lambda t: asked.get(t, 0))
             return TypeDecision(chosen, self.strategy, "below its floor", given, factors)
         scores = {t: given[t] * factors[t] for t in types}
-        return TypeDecision(max(types, key=scores.__getitem__), self.strategy, "highest score", given, factors, scores)
+        chosen = max(types, key=scores.__getitem__)
+        measured = {t: float(progress[t]) for t in types if t in progress}
+        return TypeDecision(chosen, self.strategy, "highest score", given, factors, scores, measured)
 
 
 def select_items(

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 import protocol as p
@@ -15,10 +16,19 @@ from learner_client.config import FeedbackSchedule, TypePhase
 from learner_client.feedback.dispatcher import QueryDispatcher
 from learner_client.feedback.planner import QueryPlanner
 from learner_client.feedback.records import FeedbackStore
-from learner_client.feedback.selection import SegmentChoice, TypeChoice, TypeChooser
+from learner_client.feedback.selection import (
+    PROGRESS_FLOOR,
+    ProgressReference,
+    SegmentChoice,
+    TypeChoice,
+    TypeChooser,
+    UncertaintyProgress,
+    type_uncertainties,
+)
 from learner_client.reward.joint import JointReward
 from learner_client.segments import RecordedSegment, SegmentPool
 from tests.support.answerers import FAST, Answers, ScriptedAnswerer, wait_until
+from tests.support.rewards import exact_joint_reward, linear_snapshot
 
 
 def recorded(seed: int) -> RecordedSegment:
@@ -142,6 +152,41 @@ def test_a_phase_asks_only_its_types_from_its_fraction_of_the_run_on(
         assert planner.plan(step=600) == 0  # comparisons only now, and nobody serves them
         assert planner.plan(step=900) == 2  # both again: ratings up to the schedule's 15 by then (4 + 3)
         assert planner.asked_per_type == {p.FeedbackType.RATING: 15, p.FeedbackType.COMPARISON: 0}
+    finally:
+        dispatcher.close()
+        answerer.close()
+        store.close()
+
+
+def test_the_planner_weighs_each_type_by_its_progress_on_its_references_segments(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    """``--type-progress``: the planner hands the chooser each type's ``UncertaintyProgress`` factor,
+    which the run's log shows in the type's weight."""
+    learner, answerer_session = sessions
+    answerer = top_rating_answerer(answerer_session)
+    store = FeedbackStore(tmp_path / "f.sqlite")
+    dispatcher = QueryDispatcher(learner, "Hopper-v5", store, Answers(), config=FAST)
+    pool = pool_of(16)
+    rating = p.FeedbackType.RATING
+    weights = np.zeros((4, 14))
+    weights[:, 0] = [0.5, 1.5, 0.5, 1.5]  # the masks disagree, and go on disagreeing: no progress
+    joint = exact_joint_reward(linear_snapshot({rating: weights}, obs_dim=11, action_dim=3))
+    progress = UncertaintyProgress()
+    segments = pool.snapshot()
+    flat = type_uncertainties(joint, segments, (rating,))[rating]
+    progress.references[rating] = [ProgressReference(8, tuple(segments), flat)]
+    planner = QueryPlanner("Hopper-v5", pool, FeedbackSchedule(budget=48, total_timesteps=1000, initial_fraction=1.0),
+                           TypeChooser((rating,), TypeChoice.UNCERTAINTY), SegmentChoice.RANDOM, items_per_query=4,
+                           max_in_flight=8, dispatcher=dispatcher, joint_reward=joint, already_asked=40,
+                           progress=progress)  # fmt: skip
+    planner.asked_per_type[rating] = 40  # as a resumed run counts its earlier items: 8 left of its budget
+    try:
+        wait_until(lambda: rating in dispatcher.served_types())
+        assert planner.plan(step=0) == 2
+        decisions = [q.decision for q in planner.take_planned()]
+        assert [d.reason for d in decisions] == ["highest score"] * 2
+        assert decisions[0].weights[rating] == pytest.approx(PROGRESS_FLOOR)
     finally:
         dispatcher.close()
         answerer.close()

@@ -101,6 +101,25 @@ def test_every_type_choice_is_a_row_of_the_choices_csv(tmp_path: Path) -> None:
     ]
     assert written[0]["uncertainty_rating"] == "inf" and written[0]["weight_rating"] == ""
     assert float(written[1]["score_comparison"]) == 0.45 and float(written[1]["weight_comparison"]) == 0.5
+    assert written[1]["progress_comparison"] == ""  # measured only under --type-progress
+    third = TypeChoiceMade(4096, "rating", 8, "highest score", {"rating": 0.4}, {"rating": 0.1}, {"rating": 0.04},
+                           {"rating": 0.1})  # fmt: skip
+    log.append([third])
+    with path.open() as f:
+        assert float(list(csv.DictReader(f))[2]["progress_rating"]) == 0.1
+
+
+def test_a_choices_csv_begun_before_the_progress_columns_keeps_its_columns(tmp_path: Path) -> None:
+    """A run resumed from before ``progress_<type>`` existed appends rows that fit its header."""
+    path = tmp_path / "choices.csv"
+    old = ["step", "chosen", "items", "reason", "uncertainty_rating", "weight_rating", "score_rating"]
+    path.write_text(",".join(old) + "\n0,rating,8,untrained first,inf,,\n")
+    later = TypeChoiceMade(10, "rating", 8, "highest score", {"rating": 0.5}, {"rating": 0.2}, {"rating": 0.1},
+                           {"rating": 0.2})  # fmt: skip
+    ChoiceLog(path, ["rating"]).append([later])
+    with path.open() as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == old and rows[2] == ["10", "rating", "8", "highest score", "0.5", "0.2", "0.1"]
 
 
 def test_the_summary_says_items_asked_against_training_items_per_type() -> None:

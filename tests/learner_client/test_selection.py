@@ -15,10 +15,13 @@ import pytest
 
 from learner_client.feedback.selection import (
     GATE_FLOOR,
+    PROGRESS_FLOOR,
+    PROGRESS_MIN_ITEMS,
     PredictionCache,
     SegmentChoice,
     TypeChoice,
     TypeChooser,
+    UncertaintyProgress,
     build_query,
     select_items,
     type_uncertainties,
@@ -172,6 +175,81 @@ def test_yields_score_each_type_per_asked_item() -> None:
     assert chooser.last.scores == pytest.approx({R: 0.5, C: 1.5, D: 2.0})
     # a type whose answers labelled nothing is not asked on its score
     assert chooser.choose(uncertain, gates=gates, yields={C: 0.0}) is R
+
+
+def _spread(spread: float, centre: float = 1.0, n_masks: int = 4) -> np.ndarray:
+    """Mask coefficients on feature 0 whose std is ``spread``: on constant-1 segments, an uncertainty
+    of exactly ``spread`` (``exact_joint_reward``'s running std is 1)."""
+    signs = np.tile([1.0, -1.0], n_masks // 2)
+    return on_feature(centre + spread * signs)
+
+
+def _joint(version: int, **spreads: float) -> JointReward:
+    types = {"C": C, "D": D}
+    return exact_joint_reward(linear_snapshot({types[k]: _spread(v) for k, v in spreads.items()}, version=version))
+
+
+def test_progress_is_the_share_of_the_expected_fall_measured_on_the_references_segments() -> None:
+    """From 16 to 64 items an ensemble's spread should halve (1 / sqrt(items)): halved is full progress,
+    flat the floor, a quarter lower half of it; measured on the segments of the reference, not on the
+    agent's latest (on which it may rise however much the type has learned)."""
+    then, later = constant([1.0] * 8), constant([5.0] * 8)  # the agent has moved on: 5x the uncertainty there
+    assert type_uncertainties(_joint(1, C=0.4), then, (C,))[C] == pytest.approx(0.4)
+    for now, factor in [(0.2, 1.0), (0.1, 1.0), (0.3, 0.5), (0.4, PROGRESS_FLOOR), (0.6, PROGRESS_FLOOR)]:
+        progress = UncertaintyProgress()
+        assert progress.factors(_joint(1, C=0.4), then, {C: 0.4}, {C: 16}) == {C: 1.0}  # no reference yet
+        assert len(progress.references[C]) == 1
+        assert progress.factors(_joint(2, C=now), later, {C: 5 * now}, {C: 64})[C] == pytest.approx(factor)
+        assert [r.asked for r in progress.references[C]] == [16, 64]  # its items doubled: a new reference
+
+
+def test_progress_waits_for_items_since_a_reference_and_for_a_model() -> None:
+    progress = UncertaintyProgress()
+    segments = constant([1.0] * 8)
+    progress.factors(_joint(1, C=0.4), segments, {C: 0.4, D: float("inf")}, {C: 300, D: 8})
+    assert D not in progress.references or not progress.references[D]  # no model: nothing to fall from
+    flat = _joint(2, C=0.4)
+    # a resumed run's first reference is at 300 items: measured from once it has four times as many (an
+    # expected fall of half), which also keeps one model's noise from deciding the factor
+    assert progress.factors(flat, segments, {C: 0.4}, {C: 1199})[C] == 1.0
+    assert progress.factors(flat, segments, {C: 0.4}, {C: 1200})[C] == PROGRESS_FLOOR
+    on_course = _joint(3, C=0.2)  # halved: fallen as 1 / sqrt(items) since
+    assert progress.factors(on_course, segments, {C: 0.4}, {C: 1200})[C] == pytest.approx(1.0)
+    young = UncertaintyProgress()
+    young.factors(flat, segments, {C: 0.4}, {C: 4})
+    assert young.factors(flat, segments, {C: 0.4}, {C: 4 + PROGRESS_MIN_ITEMS - 1})[C] == 1.0  # 4x, but 31 items
+    assert young.factors(flat, segments, {C: 0.4}, {C: 4 + PROGRESS_MIN_ITEMS})[C] == PROGRESS_FLOOR
+    # a type never asked has no reference and counts fully
+    assert progress.factors(flat, segments, {C: 0.4}, {C: 0})[C] == 1.0
+
+
+def test_with_progress_a_type_whose_uncertainty_never_falls_stops_taking_the_budget() -> None:
+    """H9h: corrections' disagreement on the agent's segments stayed at ~0.70 however many were asked, and
+    they took 1,251 of 1,451 items. Here C's stays at 1.0 and D's falls as 1 / sqrt(items) from 0.6."""
+
+    def run(with_progress: bool, queries: int = 30) -> dict[FeedbackType, int]:
+        chooser, progress = TypeChooser((C, D), TypeChoice.UNCERTAINTY), UncertaintyProgress()
+        asked, segments = {C: 8, D: 8}, constant([1.0] * 8)
+        for version in range(queries):
+            joint = _joint(version, C=1.0, D=0.6 * np.sqrt(8 / asked[D]))
+            uncertain = type_uncertainties(joint, segments, (C, D))
+            factors = progress.factors(joint, segments, uncertain, asked) if with_progress else None
+            chosen = chooser.choose(uncertain, gates={C: 1.0, D: 1.0}, asked=asked, progress=factors)
+            assert chosen is not None
+            asked[chosen] += 8
+        return {t: n - 8 for t, n in asked.items()}
+
+    assert run(with_progress=False) == {C: 240, D: 0}
+    # C is measured once it has 32 items past its first reference, then floored; D keeps full weight
+    assert run(with_progress=True) == {C: 32, D: 208}
+
+
+def test_the_progress_factor_multiplies_the_score_and_is_in_the_log() -> None:
+    chooser = TypeChooser((C, D), TypeChoice.UNCERTAINTY)
+    assert chooser.choose({C: 1.0, D: 0.5}, progress={C: 0.1}) is D  # 0.1 against 0.5
+    assert chooser.last is not None and chooser.last.weights == pytest.approx({C: 0.1, D: 1.0})
+    assert chooser.last.progress == {C: 0.1}  # what was measured, for the run's choices.csv
+    assert chooser.choose({C: 1.0, D: 0.5}, progress={C: 0.6}) is C
 
 
 @pytest.mark.parametrize("floor", [-0.1, 0.34, float("nan")])
