@@ -158,13 +158,14 @@ class UncertaintyProgress:
         joint_reward: JointReward,
         feedback_type: FeedbackType,
         asked: int,
-        references: Sequence[ProgressReference],
+        references: list[ProgressReference],
         cache: PredictionCache | None,
     ) -> float:
         usable = [r for r in references if r.asked <= min(asked / 4, asked - PROGRESS_MIN_ITEMS)]
         if not usable:
             return 1.0
         reference = usable[-1]
+        del references[: len(usable) - 1]  # a type's items only grow: the older ones are never used again
         now = type_uncertainties(joint_reward, reference.segments, (feedback_type,), cache)[feedback_type]
         if not np.isfinite(now):
             return 1.0  # no model of this type in this snapshot (a publication racing the read)
