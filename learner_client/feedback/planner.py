@@ -187,16 +187,15 @@ class QueryPlanner:
         while self.asked_items() < target and self.dispatcher.pending() < self.max_in_flight:
             candidates = [c for c in self.pool.snapshot() if c.sequence not in self._asked_segments]
             shortfall = target - self.asked_items()
-            uncertainties = type_uncertainties(self.joint_reward, candidates[-64:], self.chooser.types, self._cache)
+            recent = candidates[-64:]
+            uncertainties = type_uncertainties(self.joint_reward, recent, self.chooser.types, self._cache)
             for asked_type, asked in self.asked_per_type.items():
                 if asked and not np.isfinite(uncertainties.get(asked_type, np.inf)):
                     uncertainties[asked_type] = 0.0
             yields = None if self.yields is None else self.yields()
             progress = None
             if self.progress is not None:
-                progress = self.progress.factors(
-                    self.joint_reward, candidates[-64:], uncertainties, self.asked_per_type, self._cache
-                )
+                progress = self.progress.factors(self.joint_reward, recent, uncertainties, self.asked_per_type)
             feedback_type = self.chooser.choose(
                 uncertainties, available, self._gates(), self.asked_per_type, yields, progress
             )

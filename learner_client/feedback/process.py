@@ -49,7 +49,7 @@ from learner_client.feedback.dispatcher import DispatchConfig, QueryDispatcher
 from learner_client.feedback.held_out import HeldOutEvaluation
 from learner_client.feedback.planner import PlannedQuery, QueryPlanner
 from learner_client.feedback.records import FeedbackStore, QueryStatus, item_count
-from learner_client.feedback.selection import TypeChooser, UncertaintyProgress
+from learner_client.feedback.selection import PROGRESS_DIR, TypeChooser, UncertaintyProgress
 from learner_client.messages import (
     EncoderSpec,
     FeedbackStats,
@@ -188,7 +188,7 @@ class _Child:
             seed=config.seed,
             yields=self.trainer.yields if config.type_yield else None,
             phases=config.type_phases,
-            progress=UncertaintyProgress() if config.type_progress else None,
+            progress=UncertaintyProgress(config.run_dir / PROGRESS_DIR) if config.type_progress else None,
         )
         for (feedback_type, _), n in asked_before.items():  # items asked per type, across a resume
             if feedback_type in self.planner.asked_per_type:

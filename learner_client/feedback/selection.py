@@ -19,9 +19,11 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from common.files import save_npz
 from learner_client.config import SegmentChoice, TypeChoice
 from learner_client.reward.joint import JointReward, RewardSnapshot
 from learner_client.segments import RecordedSegment
@@ -102,13 +104,64 @@ def type_uncertainties(
     return result
 
 
+PROGRESS_DIR = "progress_references"
+"""Where in a run directory ``--type-progress`` keeps its references (``UncertaintyProgress``)."""
+
+
 @dataclass(frozen=True)
 class ProgressReference:
-    """A type's uncertainty on fixed segments when it had been asked ``asked`` items."""
+    """A type's uncertainty on fixed segments when it had been asked ``asked`` items: the segments'
+    steps concatenated, and each segment's length."""
 
+    feedback_type: FeedbackType
     asked: int
-    segments: tuple[RecordedSegment, ...]
     uncertainty: float
+    observations: np.ndarray
+    actions: np.ndarray
+    lengths: np.ndarray
+
+    @classmethod
+    def of(
+        cls, feedback_type: FeedbackType, asked: int, uncertainty: float, segments: Sequence[RecordedSegment]
+    ) -> ProgressReference:
+        return cls(
+            FeedbackType(feedback_type),
+            int(asked),
+            float(uncertainty),
+            np.concatenate([s.segment.observations for s in segments]).astype(np.float32),
+            np.concatenate([s.segment.actions for s in segments]).astype(np.float32),
+            np.array([len(s.segment) for s in segments]),
+        )
+
+    @property
+    def file_name(self) -> str:
+        return f"{self.feedback_type.value}_{self.asked}.npz"
+
+    def save(self, directory: Path) -> None:
+        save_npz(directory / self.file_name, feedback_type=self.feedback_type.value, asked=self.asked,
+                 uncertainty=self.uncertainty, observations=self.observations, actions=self.actions,
+                 lengths=self.lengths)  # fmt: skip
+
+    @classmethod
+    def load(cls, path: Path) -> ProgressReference:
+        with np.load(path) as data:
+            return cls(FeedbackType(str(data["feedback_type"])), int(data["asked"]), float(data["uncertainty"]),
+                       data["observations"], data["actions"], data["lengths"])  # fmt: skip
+
+    def uncertainty_now(self, joint_reward: JointReward, tries: int = 3) -> float:
+        """The type's uncertainty on these segments under the published model, as ``type_uncertainties``
+        measures it (inf: no model of the type)."""
+        for _ in range(tries):
+            snapshot, scale = joint_reward.snapshot, joint_reward.scale()
+            if snapshot is None or scale is None or self.feedback_type not in snapshot.trained:
+                return float("inf")
+            rewards = snapshot.predict(self.observations, self.actions)  # (T, M, total)
+            if joint_reward.snapshot is snapshot:  # else a new model came meanwhile: read again
+                row = snapshot.trained.index(self.feedback_type)
+                starts = np.cumsum([0, *self.lengths[:-1]])
+                spread = np.add.reduceat(rewards[row].std(axis=0), starts) / self.lengths
+                return float(spread.mean() / scale[row])
+        return float("inf")
 
 
 class UncertaintyProgress:
@@ -123,15 +176,30 @@ class UncertaintyProgress:
     new reference each time its items double, and is measured from the latest one with at most a quarter of
     its items (and ``PROGRESS_MIN_ITEMS`` back): an expected fall of at least half, which one model's noise
     does not fake (from half the items, 29 %, the factor of a 30k-step Walker2d-v5 run swung between the
-    floor and 1 from one publication to the next). None yet (a young type, or right after a resume): 1.
+    floor and 1 from one publication to the next). None yet (a young type): 1.
 
     Demonstrations and corrections set an expert's behaviour against the agent's: their answers need not
     lower their masks' disagreement on the agent's segments, and without this they kept the budget once they
     led (diagnosis.md, H9h: corrections took 1,251 of 1,451 scored items, their uncertainty flat at ~0.70).
+
+    Args:
+        directory: where the references are kept, one ``.npz`` each, so that a resumed run measures from
+            them (None: in memory only); those found there are loaded.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, directory: Path | None = None) -> None:
+        self.directory = directory
         self.references: dict[FeedbackType, list[ProgressReference]] = {}
+        self._measured: dict[tuple[FeedbackType, int], tuple[int, float]] = {}
+        """(type, reference's items) -> (model version, uncertainty on the reference then)."""
+        found = sorted(directory.glob("*_*.npz")) if directory is not None and directory.is_dir() else []
+        for path in found:
+            if path.name.endswith(".partial.npz"):
+                continue  # a write cut short: the reference is taken again at the next doubling
+            reference = ProgressReference.load(path)
+            self.references.setdefault(reference.feedback_type, []).append(reference)
+        for references in self.references.values():
+            references.sort(key=lambda r: r.asked)
 
     def factors(
         self,
@@ -139,7 +207,6 @@ class UncertaintyProgress:
         candidates: Sequence[RecordedSegment],
         uncertainties: Mapping[FeedbackType, float],
         asked: Mapping[FeedbackType, int],
-        cache: PredictionCache | None = None,
     ) -> dict[FeedbackType, float]:
         """Each type's factor now (``uncertainties``: ``type_uncertainties`` on ``candidates``, which
         become a type's new reference when its items have doubled)."""
@@ -147,31 +214,41 @@ class UncertaintyProgress:
         for feedback_type, uncertainty in uncertainties.items():
             n = asked.get(feedback_type, 0)
             references = self.references.setdefault(feedback_type, [])
-            result[feedback_type] = self._factor(joint_reward, feedback_type, n, references, cache)
+            result[feedback_type] = self._factor(joint_reward, n, references)
             fresh = not references or n >= 2 * references[-1].asked
             if fresh and n > 0 and candidates and np.isfinite(uncertainty) and uncertainty > 0:
-                references.append(ProgressReference(n, tuple(candidates), float(uncertainty)))
+                reference = ProgressReference.of(feedback_type, n, uncertainty, candidates)
+                references.append(reference)
+                if self.directory is not None:
+                    reference.save(self.directory)
         return result
 
-    @staticmethod
-    def _factor(
-        joint_reward: JointReward,
-        feedback_type: FeedbackType,
-        asked: int,
-        references: list[ProgressReference],
-        cache: PredictionCache | None,
-    ) -> float:
+    def _factor(self, joint_reward: JointReward, asked: int, references: list[ProgressReference]) -> float:
         usable = [r for r in references if r.asked <= min(asked / 4, asked - PROGRESS_MIN_ITEMS)]
         if not usable:
             return 1.0
         reference = usable[-1]
-        del references[: len(usable) - 1]  # a type's items only grow: the older ones are never used again
-        now = type_uncertainties(joint_reward, reference.segments, (feedback_type,), cache)[feedback_type]
+        for old in usable[:-1]:  # a type's items only grow: the older ones are never used again
+            references.remove(old)
+            if self.directory is not None:
+                (self.directory / old.file_name).unlink(missing_ok=True)
+        now = self._uncertainty(joint_reward, reference)
         if not np.isfinite(now):
-            return 1.0  # no model of this type in this snapshot (a publication racing the read)
+            return 1.0  # no model of this type in this snapshot
         expected_fall = 1.0 - np.sqrt(reference.asked / asked)
         fall = 1.0 - now / reference.uncertainty
         return float(np.clip(fall / expected_fall, PROGRESS_FLOOR, 1.0))
+
+    def _uncertainty(self, joint_reward: JointReward, reference: ProgressReference) -> float:
+        """``reference.uncertainty_now``, once per published model (the planner asks at every query)."""
+        snapshot = joint_reward.snapshot
+        key = (reference.feedback_type, reference.asked)
+        if snapshot is not None and (kept := self._measured.get(key)) is not None and kept[0] == snapshot.version:
+            return kept[1]
+        value = reference.uncertainty_now(joint_reward)
+        if snapshot is not None:
+            self._measured[key] = (snapshot.version, value)
+        return value
 
 
 def _score_with_one_model(

@@ -175,7 +175,7 @@ def test_the_planner_weighs_each_type_by_its_progress_on_its_references_segments
     progress = UncertaintyProgress()
     segments = pool.snapshot()
     flat = type_uncertainties(joint, segments, (rating,))[rating]
-    progress.references[rating] = [ProgressReference(8, tuple(segments), flat)]
+    progress.references[rating] = [ProgressReference.of(rating, 8, flat, segments)]
     planner = QueryPlanner("Hopper-v5", pool, FeedbackSchedule(budget=48, total_timesteps=1000, initial_fraction=1.0),
                            TypeChooser((rating,), TypeChoice.UNCERTAINTY), SegmentChoice.RANDOM, items_per_query=4,
                            max_in_flight=8, dispatcher=dispatcher, joint_reward=joint, already_asked=40,

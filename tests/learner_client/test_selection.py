@@ -9,6 +9,7 @@ from __future__ import annotations
 import warnings
 from collections import Counter
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from learner_client.feedback.selection import (
     PROGRESS_FLOOR,
     PROGRESS_MIN_ITEMS,
     PredictionCache,
+    ProgressReference,
     SegmentChoice,
     TypeChoice,
     TypeChooser,
@@ -225,6 +227,38 @@ def test_progress_waits_for_items_since_a_reference_and_for_a_model() -> None:
     assert young.factors(flat, segments, {C: 0.4}, {C: 4 + PROGRESS_MIN_ITEMS})[C] == PROGRESS_FLOOR
     # a type never asked has no reference and counts fully
     assert progress.factors(flat, segments, {C: 0.4}, {C: 0})[C] == 1.0
+
+
+def test_a_references_uncertainty_is_the_choosers_on_the_same_segments() -> None:
+    """``ProgressReference`` keeps arrays, not segments (it is saved with the run): its measure must be
+    ``type_uncertainties``' own, on any model."""
+    rng = np.random.default_rng(0)
+    joint = exact_joint_reward(linear_snapshot({C: rng.normal(size=(4, 5)), D: rng.normal(size=(4, 5))}))
+    segments = [recorded(rng.normal(size=(n, OBS_DIM)), rng.normal(size=(n, ACT_DIM))) for n in (5, 9, 3)]
+    expected = type_uncertainties(joint, segments, (C, D))
+    for t in (C, D):
+        reference = ProgressReference.of(t, 8, expected[t], segments)
+        assert reference.uncertainty_now(joint) == pytest.approx(expected[t], rel=1e-5)  # float32 steps
+    assert ProgressReference.of(R, 8, 1.0, segments).uncertainty_now(joint) == float("inf")  # no such model
+
+
+def test_references_are_kept_in_the_run_so_that_a_resumed_run_measures_from_them(tmp_path: Path) -> None:
+    directory = tmp_path / "progress_references"
+    segments = constant([1.0] * 8)
+    progress = UncertaintyProgress(directory)
+    for n in (8, 16, 32):
+        progress.factors(_joint(n, C=0.4), segments, {C: 0.4}, {C: n})
+    assert sorted(p.name for p in directory.iterdir()) == ["comparison_16.npz", "comparison_32.npz", "comparison_8.npz"]
+    (directory / "comparison_64.npz.partial.npz").write_bytes(b"cut short")  # a crash mid-write
+    resumed = UncertaintyProgress(directory)
+    assert [r.asked for r in resumed.references[C]] == [8, 16, 32]
+    # measured from its 8th item's reference as the first run would have been (flat: the floor) ...
+    assert resumed.factors(_joint(40, C=0.4), segments, {C: 0.4}, {C: 40})[C] == PROGRESS_FLOOR
+    assert resumed.factors(_joint(41, C=0.2), segments, {C: 0.2}, {C: 128})[C] == pytest.approx(1.0)
+    # ... and the references no longer needed are gone from the run too
+    assert [r.asked for r in resumed.references[C]] == [32, 128]
+    kept = sorted(p.name for p in directory.glob("comparison_*[0-9].npz"))
+    assert kept == ["comparison_128.npz", "comparison_32.npz"]
 
 
 def test_with_progress_a_type_whose_uncertainty_never_falls_stops_taking_the_budget() -> None:
