@@ -17,13 +17,14 @@ candidate subset ``oversample`` times larger than needed.
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from common.files import save_npz
+from common.files import quarantine, save_npz
 from learner_client.config import SegmentChoice, TypeChoice
 from learner_client.reward.joint import JointReward, RewardSnapshot
 from learner_client.segments import RecordedSegment
@@ -196,7 +197,11 @@ class UncertaintyProgress:
         for path in found:
             if path.name.endswith(".partial.npz"):
                 continue  # a write cut short: the reference is taken again at the next doubling
-            reference = ProgressReference.load(path)
+            try:
+                reference = ProgressReference.load(path)
+            except (OSError, ValueError, KeyError, zipfile.BadZipFile) as error:
+                quarantine(path, f"not a progress reference: {error}")  # the type measures from its next one
+                continue
             self.references.setdefault(reference.feedback_type, []).append(reference)
         for references in self.references.values():
             references.sort(key=lambda r: r.asked)

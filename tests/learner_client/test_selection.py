@@ -250,7 +250,10 @@ def test_references_are_kept_in_the_run_so_that_a_resumed_run_measures_from_them
         progress.factors(_joint(n, C=0.4), segments, {C: 0.4}, {C: n})
     assert sorted(p.name for p in directory.iterdir()) == ["comparison_16.npz", "comparison_32.npz", "comparison_8.npz"]
     (directory / "comparison_64.npz.partial.npz").write_bytes(b"cut short")  # a crash mid-write
+    (directory / "rating_8.npz").write_bytes(b"not an npz")  # a damaged file: set aside, not a crash
     resumed = UncertaintyProgress(directory)
+    assert R not in resumed.references and not (directory / "rating_8.npz").exists()
+    assert len(list(directory.glob("rating_8.npz.quarantined-*"))) == 1
     assert [r.asked for r in resumed.references[C]] == [8, 16, 32]
     # measured from its 8th item's reference as the first run would have been (flat: the floor) ...
     assert resumed.factors(_joint(40, C=0.4), segments, {C: 0.4}, {C: 40})[C] == PROGRESS_FLOOR
