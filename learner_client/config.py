@@ -216,9 +216,10 @@ class LearnerConfig:
     of it gave so far (a description labels each cluster its segment covers, ~25). Off: worse on two seeds
     (diagnosis.md H9b)."""
     type_progress: bool = False
-    """Under type_choice uncertainty, weigh each type also by how far its uncertainty fell while it was asked (the
-    share of the 1/sqrt(items) fall it achieved, at least 0.1): a type whose answers do not lower its uncertainty
-    stops taking the budget, as corrections did on Walker2d-v5 (diagnosis.md H9h)."""
+    """Under type_choice uncertainty, weigh each type also by how far its uncertainty fell while it was asked: the
+    share of the 1/sqrt(items) fall it achieved since it had a quarter of its items, on the segments it was measured
+    on then (at least 0.1; kept in the run's progress_references/). A type whose answers do not lower its uncertainty
+    stops taking the budget, as corrections took it on Walker2d-v5 (diagnosis.md H9h, H9i). Off: an experiment."""
     type_phases: tuple[TypePhase, ...] = field(
         default=(), metadata=option(parse=parse_type_phases, show=_show_type_phases)
     )
