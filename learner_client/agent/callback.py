@@ -285,16 +285,19 @@ class ChoiceLog:
         self.columns = ["step", "chosen", "items", "reason"] + [
             f"{prefix}_{t}" for t in self.types for prefix in ("uncertainty", "weight", "score", "progress")
         ]
+        self._header: list[str] | None = None
+        """The file's header once read or written (it does not change while this process appends)."""
 
     def append(self, choices: Sequence[TypeChoiceMade]) -> None:
         new = not self.path.is_file() or self.path.stat().st_size == 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        columns = self.columns
-        if not new:
+        if new:
+            self._header = self.columns
+        elif self._header is None:
             with self.path.open(newline="") as file:
-                columns = next(csv.reader(file), self.columns)
+                self._header = next(csv.reader(file), self.columns)
         with self.path.open("a", newline="") as file:
-            writer = csv.DictWriter(file, columns, extrasaction="ignore")
+            writer = csv.DictWriter(file, self._header, extrasaction="ignore")
             if new:
                 writer.writeheader()
             for c in choices:

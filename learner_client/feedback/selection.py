@@ -77,13 +77,20 @@ class PredictionCache:
             observations = np.concatenate([s.segment.observations for s in missing])
             actions = np.concatenate([s.segment.actions for s in missing])
             rewards = snapshot.predict(observations, actions)  # (T, M, total)
-            starts = np.cumsum([0, *(len(s.segment) for s in missing)])[:-1]
-            returns = np.add.reduceat(rewards, starts, axis=2)
-            spread = np.add.reduceat(rewards.std(axis=1), starts, axis=1) / np.diff([*starts, rewards.shape[2]])
+            returns, spread = _per_segment(rewards, np.array([len(s.segment) for s in missing]))
             for i, s in enumerate(missing):
                 self._entries[id(s)] = (s, returns[:, :, i], spread[:, i])
         entries = [self._entries[id(s)] for s in segments]
         return np.stack([e[1] for e in entries], axis=-1), np.stack([e[2] for e in entries], axis=-1)
+
+
+def _per_segment(rewards: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rewards ``(T, M, total)`` of segments of ``lengths`` laid end to end -> each segment's return under
+    every mask ``(T, M, N)`` and the mean over its steps of the spread across masks ``(T, N)``."""
+    starts = np.cumsum([0, *lengths[:-1]])
+    returns = np.add.reduceat(rewards, starts, axis=2)
+    spread = np.add.reduceat(rewards.std(axis=1), starts, axis=1) / lengths
+    return returns, spread
 
 
 def type_uncertainties(
@@ -159,9 +166,7 @@ class ProgressReference:
             rewards = snapshot.predict(self.observations, self.actions)  # (T, M, total)
             if joint_reward.snapshot is snapshot:  # else a new model came meanwhile: read again
                 row = snapshot.trained.index(self.feedback_type)
-                starts = np.cumsum([0, *self.lengths[:-1]])
-                spread = np.add.reduceat(rewards[row].std(axis=0), starts) / self.lengths
-                return float(spread.mean() / scale[row])
+                return float(_per_segment(rewards, self.lengths)[1][row].mean() / scale[row])
         return float("inf")
 
 
