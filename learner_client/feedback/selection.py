@@ -240,6 +240,7 @@ class UncertaintyProgress:
         reference = usable[-1]
         for old in usable[:-1]:  # a type's items only grow: the older ones are never used again
             references.remove(old)
+            self._measured.pop((old.feedback_type, old.asked), None)
             if self.directory is not None:
                 (self.directory / old.file_name).unlink(missing_ok=True)
         now = self._uncertainty(joint_reward, reference)

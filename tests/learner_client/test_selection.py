@@ -207,6 +207,7 @@ def test_progress_is_the_share_of_the_expected_fall_measured_on_the_references_s
     for n in (8, 16, 32, 64, 128):
         progress.factors(_joint(n, C=0.4), then, {C: 0.4}, {C: n})
     assert [r.asked for r in progress.references[C]] == [32, 64, 128]  # measured from 32: 8 and 16 are let go
+    assert {asked for _, asked in progress._measured} == {32}  # and so is what was measured on them
 
 
 def test_progress_waits_for_items_since_a_reference_and_for_a_model() -> None:
