@@ -215,11 +215,12 @@ class LearnerConfig:
     """Under type_choice uncertainty, score each type per asked item: times the training items one answered item
     of it gave so far (a description labels each cluster its segment covers, ~25). Off: worse on two seeds
     (diagnosis.md H9b)."""
-    type_progress: bool = False
+    type_progress: bool = field(default=True, metadata=option(negate="--no-type-progress"))
     """Under type_choice uncertainty, weigh each type also by how far its uncertainty fell while it was asked: the
     share of the 1/sqrt(items) fall it achieved since it had a quarter of its items, on the segments it was measured
     on then (at least 0.1; kept in the run's progress_references/). A type whose answers do not lower its uncertainty
-    stops taking the budget, as corrections took it on Walker2d-v5 (diagnosis.md H9h, H9i). Off: an experiment."""
+    stops taking the budget, as corrections took it on Walker2d-v5 (diagnosis.md H9h, H9i). The default since H9i;
+    off (--no-type-progress): the chooser of before."""
     type_phases: tuple[TypePhase, ...] = field(
         default=(), metadata=option(parse=parse_type_phases, show=_show_type_phases)
     )

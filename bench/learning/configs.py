@@ -10,7 +10,11 @@ from __future__ import annotations
 from protocol import FeedbackType
 from protocol.kinds import AGENT_SEGMENT_TYPES
 
-BEFORE_H9G = ["--gate-types", "all", "--reward-clip"]
+BEFORE_H9I = ["--no-type-progress"]
+"""The learner's default until H9i (``diagnosis.md``): the type chooser without each type's progress. The configs
+that ran before it pin it, so that their commands still reproduce what they measured."""
+
+BEFORE_H9G = ["--gate-types", "all", "--reward-clip", *BEFORE_H9I]
 """The learner's defaults until H9g (``diagnosis.md``): gates measured on every type's items, the survival shift
 clipped at 0. The configs of the diagnosis and the grid's cells before it ran with them (its single types as
 ``<type>+clip``, ``clip`` being all they change there)."""
@@ -22,10 +26,13 @@ still reproduce what they measured."""
 CONFIGS: dict[str, list[str]] = {
     "true": ["--reward", "true"],
     **{t.value: ["--types", t.value] for t in FeedbackType},
-    # The learner's defaults: uncertainty type choice, inverse variance, gates to the power 4 measured on the items
-    # about the agent's own segments, a front-loaded schedule, the survival shift unclipped.
+    # The learner's defaults: uncertainty type choice weighed by each type's progress, inverse variance, gates to the
+    # power 4 measured on the items about the agent's own segments, a front-loaded schedule, the survival shift
+    # unclipped.
     "mix": ["--types", "all"],
     "mix_mean": ["--types", "all", "--combination", "mean"],
+    # The grid's mix cells from H9g until H9i.
+    "mix_before_h9i": ["--types", "all", *BEFORE_H9I],
     # The grid's mix cells until H9g.
     "mix_before_h9g": ["--types", "all", *BEFORE_H9G],
     "mix_mean_before_h9g": ["--types", "all", "--combination", "mean", *BEFORE_H9G],
@@ -71,13 +78,14 @@ CONFIGS: dict[str, list[str]] = {
     # H9e: demonstrations and corrections validate on expert-against-agent items (their own and each
     # other's) while ranking the agent's own segments backwards early on (H3, H4, H9b): measure every
     # gate on the four types whose items are about the agent's own segments. With the clip of its time; H9g's
-    # mix_gate_agent+noclip is today's default mix.
-    "mix_gate_agent": ["--types", "all", "--gate-types", ",".join(AGENT_SEGMENT_TYPES), "--reward-clip"],
+    # mix_gate_agent+noclip is the default mix of H9g-H9h (mix_before_h9i).
+    "mix_gate_agent": ["--types", "all", "--gate-types", ",".join(AGENT_SEGMENT_TYPES), "--reward-clip", *BEFORE_H9I],
     # H9h: on Walker2d-v5 the mix runs that gave demonstrations and corrections more than their first items
-    # ended lower (19 runs of every gate setting: median 872 against 1,391). Today's mix without those two types.
-    "mix_agent_types": ["--types", ",".join(AGENT_SEGMENT_TYPES)],
+    # ended lower (19 runs of every gate setting: median 872 against 1,391). That default mix without those two types.
+    "mix_agent_types": ["--types", ",".join(AGENT_SEGMENT_TYPES), *BEFORE_H9I],
     # H9i: keep all six, but weigh each type by how far its uncertainty fell while it was asked (measured on
     # fixed segments): a type whose answers do not lower it, as corrections' did not there, stops taking the budget.
+    # Today's default mix since; its cells are also recorded as mix.
     "mix_progress": ["--types", "all", "--type-progress"],
 }
 """Defaults everywhere else: PPO with the environment's expert recipe, disagreement segment choice."""

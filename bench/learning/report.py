@@ -28,8 +28,9 @@ BOOTSTRAP_REPS = 5000
 SINGLE_TYPES = ("rating", "comparison", "demonstration", "correction", "description", "descriptive_preference")
 SINGLE_TYPE_MODIFIERS = ("clip",)
 """Modifiers that keep a config a single type of the grid: ``<type>+clip`` ran on the learner's clip before H9g."""
-MIX_CONFIGS = ("mix", "mix_before_h9g")
-"""The uncertainty-weighted mixes the targets judge: today's default and the one before H9g, each under its name."""
+MIX_CONFIGS = ("mix", "mix_before_h9i", "mix_before_h9g")
+"""The uncertainty-weighted mixes the targets judge: today's default and those before H9i and H9g, each under its
+name."""
 FULL_SEEDS = 3
 """Seeds per config the issue's grid asks for: a target judged on fewer is marked "so far"."""
 SPEED_TARGET = 0.8

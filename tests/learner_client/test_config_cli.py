@@ -128,6 +128,7 @@ def test_a_switch_has_a_flag_for_each_state_and_the_last_one_wins() -> None:
     assert config_from(["--reward-clip"]).reward_clip is True
     assert config_from(["--no-reward-clip", "--reward-clip"]).reward_clip is True
     assert config_from(["--gate-by-validation", "--no-gating"]).gate_by_validation is False
+    assert config_from([]).type_progress is True and config_from(["--no-type-progress"]).type_progress is False
     clip = next(a for a in parser()._actions if "--reward-clip" in a.option_strings)
     assert clip.option_strings == ["--reward-clip", "--no-reward-clip"] and clip.help
     assert "--reward-clip turns on, --no-reward-clip off" in clip.help
