@@ -18,6 +18,7 @@ from typing import Any
 
 from common import settings
 from learner_client.config import LearnerConfig, RewardSource
+from protocol import FeedbackType
 
 CONFIG_FILE = "config.json"
 STATE_FILES = ("agent.zip", "feedback.sqlite")
@@ -36,12 +37,22 @@ FREE_TO_CHANGE = frozenset({
 AGENT_SETTINGS = frozenset({"env_id", "algorithm", "seed", "n_envs", "reward"})
 """All that defines a true-reward run."""
 
+BEFORE_THE_SETTING: dict[str, Any] = {
+    "reward_clip": True,  # clipped until H9g, when the setting came with the new default
+    "gate_types": [t.value for t in FeedbackType],  # every type's items until H9e (a default since H9g)
+    "type_progress": False,  # the chooser without progress until H9i (off when it came, the default since)
+}
+"""What a run whose ``config.json`` predates a setting did, where today's default does otherwise (``config.json``
+form): resumed with today's default, such a run would switch silently. A setting whose default changes after it
+came needs an entry here."""
+
 
 @dataclass(frozen=True)
 class SettingChange:
     name: str
     run: Any
-    """The run's value, as its ``config.json`` holds it (None with ``recorded`` False)."""
+    """The run's value, as its ``config.json`` holds it (with ``recorded`` False: what it did before the setting
+    came, ``BEFORE_THE_SETTING``, or None)."""
     now: Any
     """This command's, the same way."""
     recorded: bool = True
@@ -50,7 +61,8 @@ class SettingChange:
     def describe(self) -> str:
         flag = settings.flag_of(LearnerConfig, self.name)
         if not self.recorded:
-            return f"{flag}: not recorded (the run predates it), now {_show(self.now)}"
+            then = "" if self.run is None else f"; it ran as {_show(self.run)}"
+            return f"{flag}: not recorded (the run predates it{then}), now {_show(self.now)}"
         return f"{flag}: the run's {_show(self.run)}, now {_show(self.now)}"
 
 
@@ -89,11 +101,14 @@ def changed_settings(config: LearnerConfig) -> tuple[list[SettingChange], list[S
     defining: list[SettingChange] = []
     free: list[SettingChange] = []
     for name, value in now.items():
-        if name in saved and saved[name] == value:
+        recorded = name in saved
+        ran = saved[name] if recorded else BEFORE_THE_SETTING.get(name)
+        if ran == value and (recorded or name in BEFORE_THE_SETTING):
             continue
-        change = SettingChange(name, saved.get(name), value, recorded=name in saved)
+        change = SettingChange(name, ran, value, recorded=recorded)
         free_here = name in FREE_TO_CHANGE or (true_run and name not in AGENT_SETTINGS)
-        (free if free_here or not change.recorded else defining).append(change)
+        known = recorded or name in BEFORE_THE_SETTING
+        (free if free_here or not known else defining).append(change)
     return defining, free
 
 
@@ -101,8 +116,9 @@ def check_resume(config: LearnerConfig) -> list[SettingChange]:
     """Refuse (``ChangedSettingsError``) a resume that would change what the run learns, unless the
     config accepts it; return every change (to record once the run's step count is known).
 
-    A setting the run's ``config.json`` lacks is not refused (the run predates it, and a new option's
-    default keeps the old behaviour), but it is listed."""
+    A setting the run's ``config.json`` lacks is not refused where the run predates it and the setting's default
+    keeps the old behaviour, but it is listed; where the default does otherwise (``BEFORE_THE_SETTING``) the run's
+    behaviour then is compared, as if recorded."""
     defining, free = changed_settings(config)
     if defining and not config.accept_changed_settings:
         raise ChangedSettingsError(config.run_dir, defining)

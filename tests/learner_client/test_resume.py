@@ -74,14 +74,32 @@ def test_a_new_directory_or_one_without_state_is_no_resume(tmp_path: Path) -> No
     assert check_resume(config) == []
 
 
+def _predating(run: LearnerConfig, *names: str) -> None:
+    saved = json.loads((run.run_dir / "config.json").read_text())
+    for name in names:
+        del saved[name]
+    (run.run_dir / "config.json").write_text(json.dumps(saved))
+
+
 def test_a_setting_the_run_predates_is_listed_not_refused(tmp_path: Path) -> None:
     run = started_run(tmp_path)
-    saved = json.loads((run.run_dir / "config.json").read_text())
-    del saved["gate_types"]
-    (run.run_dir / "config.json").write_text(json.dumps(saved))
+    _predating(run, "type_yield")  # came off, as runs before it were
     (change,) = check_resume(run)
-    assert change.name == "gate_types" and not change.recorded
-    assert change.describe().startswith("--gate-types: not recorded (the run predates it)")
+    assert change.name == "type_yield" and not change.recorded
+    assert change.describe() == "--type-yield: not recorded (the run predates it), now False"
+
+
+def test_a_predated_setting_whose_default_changed_since_is_what_the_run_did_then(tmp_path: Path) -> None:
+    """A run from before --type-progress chose types without progress; today's default weighs by it: resumed
+    with today's default it would switch silently."""
+    run = started_run(tmp_path)
+    _predating(run, "type_progress", "reward_clip")
+    ran_then = r"--type-progress: not recorded \(the run predates it; it ran as False\), now True"
+    with pytest.raises(ChangedSettingsError, match=ran_then):
+        check_resume(run)
+    assert check_resume(replace(run, type_progress=False, reward_clip=True)) == []  # as it ran: a plain resume
+    defining, _ = changed_settings(replace(run, type_progress=False))  # today's unclipped default, where it clipped
+    assert [(c.name, c.run, c.now, c.recorded) for c in defining] == [("reward_clip", True, False, False)]
 
 
 def test_a_true_reward_run_is_defined_by_its_agent_alone(tmp_path: Path) -> None:
