@@ -38,9 +38,9 @@ AGENT_SETTINGS = frozenset({"env_id", "algorithm", "seed", "n_envs", "reward"})
 """All that defines a true-reward run."""
 
 BEFORE_THE_SETTING: dict[str, Any] = {
-    "reward_clip": True,  # clipped until H9g, when the setting came with the new default
-    "gate_types": [t.value for t in FeedbackType],  # every type's items until H9e (a default since H9g)
-    "type_progress": False,  # the chooser without progress until H9i (off when it came, the default since)
+    "reward_clip": True,  # the survival shift was clipped at 0 until H9g
+    "gate_types": [t.value for t in FeedbackType],  # the gates were measured on every type's items until H9g
+    "type_progress": False,  # the chooser had no progress factor until H9i
 }
 """What a run whose ``config.json`` predates a setting did, where today's default does otherwise (``config.json``
 form): resumed with today's default, such a run would switch silently. A setting whose default changes after it
