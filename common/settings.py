@@ -150,6 +150,18 @@ def flag_of(cls: type, name: str) -> str:
     return own or _flag(name)
 
 
+def command_line(cls: type, name: str, value: Any) -> list[str]:
+    """The options that set field ``name`` of ``cls`` to ``value``, given as a ``config.json`` holds it (enums as their
+    values): ``["--no-reward-clip"]``, ``["--seed", "3"]``, ``["--gate-types", "rating,comparison"]``."""
+    found = next(f for f in dataclasses.fields(cls) if f.name == name)
+    opts, flag = _options(found), flag_of(cls, name)
+    if isinstance(value, bool) and opts.negate:
+        return [flag if value else opts.negate]
+    if isinstance(value, bool):
+        return [flag] if value else []
+    return [flag, _option_text(found, value)]
+
+
 def _dest(prefix: str, name: str) -> str:
     return f"{prefix}{name}"
 
@@ -214,7 +226,11 @@ def add_options(
 def shown_value(f: dataclasses.Field[Any], value: Any) -> str:
     """A value as one writes it on the command line (``rating,comparison``, ``128,128``, ``none``)."""
     show = _options(f).show
-    value = show(value) if show is not None else value
+    return _option_text(f, show(value) if show is not None else value)
+
+
+def _option_text(f: dataclasses.Field[Any], value: Any) -> str:
+    """``value``, already in its field's own form (after ``show``, or as ``config.json`` holds it), as text."""
     if value is None:
         return "none"
     if isinstance(value, enum.Enum):

@@ -72,9 +72,12 @@ class ChangedSettingsError(ValueError):
     def __init__(self, run_dir: Path, changes: list[SettingChange]) -> None:
         self.run_dir, self.changes = run_dir, changes
         listed = "; ".join(change.describe() for change in changes)
+        # its config.toml predates these too: what the run did then is given as options
+        then = [arg for c in changes if not c.recorded for arg in settings.command_line(LearnerConfig, c.name, c.run)]
+        also = f" {' '.join(then)}" if then else ""
         super().__init__(
             f"{run_dir} holds a run with other settings ({listed}). To go on with the run's own settings, pass "
-            f"--config {run_dir / 'config.toml'} (options after it still apply); to go on with these, add "
+            f"--config {run_dir / 'config.toml'}{also} (options after it still apply); to go on with these, add "
             "--accept-changed-settings (the changes are kept in resumes.jsonl); or start a new --run-dir"
         )
 

@@ -132,3 +132,14 @@ def test_a_switch_has_a_flag_for_each_state_and_the_last_one_wins() -> None:
     clip = next(a for a in parser()._actions if "--reward-clip" in a.option_strings)
     assert clip.option_strings == ["--reward-clip", "--no-reward-clip"] and clip.help
     assert "--reward-clip turns on, --no-reward-clip off" in clip.help
+
+
+def test_command_line_gives_the_options_that_set_a_value_and_they_parse_back() -> None:
+    assert settings.command_line(LearnerConfig, "type_progress", False) == ["--no-type-progress"]
+    assert settings.command_line(LearnerConfig, "reward_clip", True) == ["--reward-clip"]
+    assert settings.command_line(LearnerConfig, "type_yield", True) == ["--type-yield"]
+    assert settings.command_line(LearnerConfig, "seed", 3) == ["--seed", "3"]
+    every_type = [t.value for t in FeedbackType]
+    args = settings.command_line(LearnerConfig, "gate_types", every_type)
+    assert config_from(args).gate_types == tuple(FeedbackType)
+    assert not config_from(settings.command_line(LearnerConfig, "type_progress", False)).type_progress

@@ -95,8 +95,10 @@ def test_a_predated_setting_whose_default_changed_since_is_what_the_run_did_then
     run = started_run(tmp_path)
     _predating(run, "type_progress", "reward_clip")
     ran_then = r"--type-progress: not recorded \(the run predates it; it ran as False\), now True"
-    with pytest.raises(ChangedSettingsError, match=ran_then):
+    with pytest.raises(ChangedSettingsError, match=ran_then) as refused:
         check_resume(run)
+    # its config.toml predates the settings too: the way on with its own names what it did then
+    assert f"--config {run.run_dir / 'config.toml'} --no-type-progress --reward-clip (options" in str(refused.value)
     assert check_resume(replace(run, type_progress=False, reward_clip=True)) == []  # as it ran: a plain resume
     defining, _ = changed_settings(replace(run, type_progress=False))  # today's unclipped default, where it clipped
     assert [(c.name, c.run, c.now, c.recorded) for c in defining] == [("reward_clip", True, False, False)]
