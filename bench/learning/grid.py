@@ -227,9 +227,37 @@ class CellFailed(RuntimeError):
     """A cell's learner or evaluation exited with an error (its log says why)."""
 
 
+def run_dir_of(cell: Cell, settings: GridSettings) -> Path:
+    return settings.runs_dir / cell.env_id / cell.config / f"seed{cell.seed}"
+
+
+def next_step(cell: Cell, settings: GridSettings, recorded: set[str]) -> str:
+    """What the driver does with ``cell`` next: ``recorded`` (skipped; a second run of it is recorded as
+    ``<key>/run2``), ``evaluate`` (trained, not recorded), ``resume`` (a checkpoint in its run directory) or
+    ``run``."""
+    if cell.key in recorded:
+        return "recorded"
+    run_dir = run_dir_of(cell, settings)
+    if _finished(run_dir / "summary.json", settings.timesteps):
+        return "evaluate"
+    return "resume" if (run_dir / "agent.zip").is_file() else "run"
+
+
+def print_plan(cells: Sequence[Cell], settings: GridSettings) -> None:
+    """One line per cell: what the driver would do with it, and the runs of it the results file holds."""
+    recorded = finished_keys(settings.results)
+    for cell in cells:
+        runs = sum(1 for key in recorded if key == cell.key or key.startswith(f"{cell.key}/run"))
+        step = next_step(cell, settings, recorded)
+        where = f" from {run_dir_of(cell, settings)}" if step in ("evaluate", "resume") else ""
+        print(f"{step:<9} {cell.key}{where}" + (f" ({runs} runs)" if runs > 1 else ""))
+    todo = sum(next_step(c, settings, recorded) != "recorded" for c in cells)
+    print(f"{len(cells) - todo} of {len(cells)} cells recorded in {settings.results}; {todo} to run")
+
+
 def run_cell(cell: Cell, settings: GridSettings) -> dict[str, object]:
     """Train (or resume, or only evaluate) one cell and return its record."""
-    run_dir = settings.runs_dir / cell.env_id / cell.config / f"seed{cell.seed}"
+    run_dir = run_dir_of(cell, settings)
     summary_file = run_dir / "summary.json"
     resumed = (run_dir / "agent.zip").is_file()
     if not _finished(summary_file, settings.timesteps):
@@ -403,6 +431,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--checkpoint-every", type=int, default=25_000, help="steps between checkpoints to resume from")
     p.add_argument("--learner-args", default="", help="further learner-client options for every cell")
     p.add_argument("--oracle-args", default="", help="further oracle-server options, e.g. '--beta 0.1'")
+    p.add_argument("--dry-run", action="store_true", help="print what would be done with each cell (recorded, "
+                   "evaluate, resume or run) against --results and --runs-dir, and start nothing")  # fmt: skip
     return p.parse_args(argv)
 
 
@@ -426,6 +456,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         extra_args=tuple(args.learner_args.split()), oracle_args=tuple(args.oracle_args.split()),
         sitting=f"{time.strftime('%Y-%m-%dT%H:%M:%S%z')}/{os.getpid()}",
     )  # fmt: skip
+    if args.dry_run:
+        print_plan(cells, settings)
+        return 0
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     try:

@@ -61,6 +61,32 @@ def test_a_torn_last_line_is_ignored_and_never_glued_onto(tmp_path: Path) -> Non
     assert results.read_text().splitlines()[-1] == json.dumps({"key": "c"})
 
 
+def test_a_dry_run_says_what_each_cell_needs_and_starts_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    results, runs = tmp_path / "cells.jsonl", tmp_path / "runs"
+    for key in ("Swimmer-v5/true/seed0", "Swimmer-v5/true/seed0/run2"):
+        append_result(results, {"key": key})
+    trained, halfway = runs / "Swimmer-v5/true/seed1", runs / "Swimmer-v5/true/seed2"
+    for run_dir in (trained, halfway):
+        run_dir.mkdir(parents=True)
+        (run_dir / "agent.zip").write_bytes(b"")
+    (trained / "summary.json").write_text(json.dumps({"timesteps": 2048}))
+    (halfway / "summary.json").write_text(json.dumps({"timesteps": 1024}))
+    argv = ["--envs", "Swimmer-v5", "--configs", "true", "--seeds", "0,1,2,3", "--timesteps", "2048",
+            "--runs-dir", str(runs), "--results", str(results), "--dry-run"]  # fmt: skip
+    assert main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [
+        "recorded  Swimmer-v5/true/seed0 (2 runs)",
+        f"evaluate  Swimmer-v5/true/seed1 from {trained}",
+        f"resume    Swimmer-v5/true/seed2 from {halfway}",
+        "run       Swimmer-v5/true/seed3",
+        f"1 of 4 cells recorded in {results}; 3 to run",
+    ]
+    assert not (runs / "Swimmer-v5/true/seed3").exists() and len(results.read_text().splitlines()) == 2
+
+
 GRID_STEPS = 16_384
 """Long enough that the learned cell (~1,800 steps/s here) cannot finish between its first
 checkpoint and the SIGTERM that interrupts it (at 4,096 it once did, on a loaded machine)."""
