@@ -246,12 +246,13 @@ def next_step(cell: Cell, settings: GridSettings, recorded: set[str]) -> str:
 def print_plan(cells: Sequence[Cell], settings: GridSettings) -> None:
     """One line per cell: what the driver would do with it, and the runs of it the results file holds."""
     recorded = finished_keys(settings.results)
+    todo = 0
     for cell in cells:
         runs = sum(1 for key in recorded if key == cell.key or key.startswith(f"{cell.key}/run"))
         step = next_step(cell, settings, recorded)
+        todo += step != "recorded"
         where = f" from {run_dir_of(cell, settings)}" if step in ("evaluate", "resume") else ""
         print(f"{step:<9} {cell.key}{where}" + (f" ({runs} runs)" if runs > 1 else ""))
-    todo = sum(next_step(c, settings, recorded) != "recorded" for c in cells)
     print(f"{len(cells) - todo} of {len(cells)} cells recorded in {settings.results}; {todo} to run")
 
 

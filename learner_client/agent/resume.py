@@ -105,12 +105,12 @@ def changed_settings(config: LearnerConfig) -> tuple[list[SettingChange], list[S
     free: list[SettingChange] = []
     for name, value in now.items():
         recorded = name in saved
+        known = recorded or name in BEFORE_THE_SETTING  # what the run did is known, recorded or not
         ran = saved[name] if recorded else BEFORE_THE_SETTING.get(name)
-        if ran == value and (recorded or name in BEFORE_THE_SETTING):
+        if known and ran == value:
             continue
         change = SettingChange(name, ran, value, recorded=recorded)
         free_here = name in FREE_TO_CHANGE or (true_run and name not in AGENT_SETTINGS)
-        known = recorded or name in BEFORE_THE_SETTING
         (free if free_here or not known else defining).append(change)
     return defining, free
 
