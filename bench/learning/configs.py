@@ -102,6 +102,10 @@ MODIFIERS: dict[str, list[str]] = {
     # H8: disagreement picks the pairs whose preference the masks doubt most, which are near-ties,
     # and the paper's teacher answers near-ties "equal"; the peer's fragments are random.
     "random_segments": ["--segment-choice", "random"],
+    # H9j: on Walker2d-v5 ratings alone beat every other single type, and the mix asks them their first 8-16 items
+    # (a model of 8 items validates at 0.05-0.10, so the chooser never asks again): each trained type keeps 5 %
+    # of the items (H9's floor, on today's defaults), so every type earns the gate it would have.
+    "floor": ["--type-floor", "0.05"],
 }
 """Modifiers of the learner's options."""
 
