@@ -120,13 +120,15 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, An
         cells[(record["env"], record["config"])].append(record)
     table: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
     for (env, config), group in sorted(cells.items()):
-        returns = [r["eval_return_mean"] for r in group]
+        samples = distinct_runs(group)
+        returns = [r["eval_return_mean"] for r in samples]
         iqm, low, high = iqm_with_interval(returns)
         table[env][config] = {
             "seeds": sorted({r["seed"] for r in group}),
-            "runs": len(group),  # more than the seeds where a seed was run again (the IQM counts every run)
+            "runs": len(samples),  # more than the seeds where a seed was run again (the IQM counts every run)
+            "repeats": len(group) - len(samples),
             "returns": returns,
-            "by_seed": [(r["seed"], r["eval_return_mean"]) for r in group],
+            "by_seed": [(r["seed"], r["eval_return_mean"]) for r in samples],
             "iqm": iqm,
             "ci": (low, high),
             "steps_per_s": float(np.mean([r["steps_per_s"] for r in group])),
@@ -140,6 +142,22 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, An
             "cpu_per_kstep": _cpu_per_kstep(group),
         }
     return table
+
+
+def distinct_runs(group: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``group``'s runs less those that repeat an earlier run of their seed episode for episode: PPO on the true
+    reward is deterministic (a second run of a seed, there to time a learned cell beside it, returned 1,688.5 again
+    on Walker2d-v5), and counting one sample twice would move the IQM (1,402 to 1,509). A learned cell's rerun differs
+    (answers arrive asynchronously) and counts."""
+    seen: set[tuple[int, tuple[float, ...]]] = set()
+    kept = []
+    for record in group:
+        episodes = (int(record["seed"]), tuple(float(x) for x in record.get("eval_returns", ())))
+        if episodes[1] and episodes in seen:
+            continue
+        seen.add(episodes)
+        kept.append(record)
+    return kept
 
 
 def true_iqm(true: dict[str, Any], row: dict[str, Any]) -> float:
@@ -186,7 +204,9 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
     lines = [f"# Learning grid: `{results.name}`", ""]
     lines.append(
         "Final policy: deterministic true return over 10 episodes (`learner-client evaluate`); IQM over seeds "
-        f"with a 95 % stratified-bootstrap interval (rliable, {BOOTSTRAP_REPS} reps). Steps/s: the agent's env "
+        f"with a 95 % stratified-bootstrap interval (rliable, {BOOTSTRAP_REPS} reps), every run of a seed counted, "
+        "except one that repeats an earlier run episode for episode (PPO on the true reward is deterministic: "
+        "\"+N identical\", timed but counted once). Steps/s: the agent's env "
         "steps per second; in brackets, over the true-reward cell of the same sitting (side by side, or one "
         "after the other in one run of the driver), the mean over the cells that had one and how many did. "
         "Items: training items per type (a description gives one per cluster it covers). / true: over the true "
@@ -206,11 +226,14 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
             ratio = "-" if (x := _ratio(row, true)) is None else f"{x:.2f}"
             speed = f"{row['steps_per_s']:.0f}"
             if row["speed_ratios"] and config != "true":
-                speed += f" ({np.mean(row['speed_ratios']):.2f}, {len(row['speed_ratios'])} of {row['runs']})"
+                cells = row["runs"] + row["repeats"]
+                speed += f" ({np.mean(row['speed_ratios']):.2f}, {len(row['speed_ratios'])} of {cells})"
             corr = f"{row['segment_corr']:.2f}" if row["segment_corr"] is not None else "-"
             items = ", ".join(f"{SHORT.get(k, k)} {v:.0f}" for k, v in row["items"].items() if v) or "-"
             low, high = row["ci"]
             runs = f" ({row['runs']})" if row["runs"] != len(row["seeds"]) else ""
+            if row["repeats"]:
+                runs += f" (+{row['repeats']} identical)"
             lines.append(
                 f"| {config} | {len(row['seeds'])}{runs} | {row['timesteps']:,} "
                 f"| {row['iqm']:.0f} [{low:.0f}, {high:.0f}] | {ratio} | {speed} | {corr} | {items} |"

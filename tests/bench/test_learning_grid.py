@@ -227,10 +227,15 @@ def test_the_report_gives_iqm_intervals_ratios_and_a_figure(tmp_path: Path) -> N
     rerun = {**record("comparison", 0, 30.0), "key": "HalfCheetah-v5/comparison/seed0/run2"}
     reruns = [record("comparison", 0, 10.0), rerun]
     rows += [{**r, "sitting": "alone"} for r in reruns]
+    for r in rows:
+        r["eval_returns"] = [r["eval_return_mean"]]
+    # a deterministic rerun (the true reward's seed 0 again, beside another cell): timed, counted once
+    rows.append({**record("true", 0, 100.0), "key": "HalfCheetah-v5/true/seed0/run2", "eval_returns": [100.0]})
     results.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"torn')
     assert report([str(results)]) == 0
     table = results.with_suffix(".md").read_text()
     assert "| comparison | 1 (2) | 2,000 | 20 [" in table  # a seed run twice: the IQM counts both runs
+    assert "| true | 3 (+1 identical) | 2,000 | 200 [" in table  # not 150, as 100, 100, 200, 300 would give
     assert "| mix | 3 | 2,000 | 100 [" in table and "| 0.50 | 80 (0.80, 2 of 3) | 0.50 | cmp 10 |" in table
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.50x in HalfCheetah-v5." in table
     assert "(of 2 with a true-reward cell in the same sitting): **met**, the slowest 0.80x" in table
