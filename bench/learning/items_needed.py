@@ -23,7 +23,7 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -55,35 +55,34 @@ class SizeResult:
     last_r: float | None
 
 
-def answered_queries(run_dir: Path) -> list[tuple[Query, Reply]]:
-    """The run's own answered queries, in the order the answers arrived."""
+def read_run(run_dir: Path) -> tuple[list[tuple[Query, Reply]], list[TestSegment]]:
+    """The run's own answered queries in the order the answers arrived, and every segment of them whose true
+    rewards the learner recorded (one read of its ``feedback.sqlite``)."""
     from learner_client.feedback.records import FeedbackStore, Origin
 
     store = FeedbackStore(run_dir / "feedback.sqlite")
     try:
-        return [(a.query, a.reply) for a in store.answers() if a.origin is Origin.OWN]
-    finally:
-        store.close()
-
-
-def recorded_segments(run_dir: Path, answered: Sequence[tuple[Query, Reply]]) -> list[TestSegment]:
-    """Every segment of ``answered`` whose true rewards the learner recorded, in answer order."""
-    from learner_client.feedback.records import FeedbackStore
-
-    store = FeedbackStore(run_dir / "feedback.sqlite")
-    try:
+        answered = [(a.query, a.reply) for a in store.answers() if a.origin is Origin.OWN]
         recordings = store.recordings()
     finally:
         store.close()
     segments = []
     for order, (query, _) in enumerate(answered):
-        for item, asked in enumerate(asked_items(query)):
-            for side, segment in enumerate(asked if isinstance(asked, tuple) else (asked,)):
-                recording = recordings.get((query.query_id, item, side))
-                if recording is not None and isinstance(segment, Segment):
-                    segments.append(TestSegment(np.asarray(segment.observations), np.asarray(segment.actions),
-                                                float(recording.true_rewards.sum()), order))  # fmt: skip
-    return segments
+        for item, side, segment in _asked_segments(query):
+            recording = recordings.get((query.query_id, item, side))
+            if recording is not None:
+                segments.append(TestSegment(np.asarray(segment.observations), np.asarray(segment.actions),
+                                            float(recording.true_rewards.sum()), order))  # fmt: skip
+    return answered, segments
+
+
+def _asked_segments(query: Query) -> Iterator[tuple[int, int, Segment]]:
+    """(item, side, segment) of each segment a query asks about, keyed as the learner's recordings are (side 1:
+    a pair's second; none for a demonstration's start states)."""
+    for item, asked in enumerate(asked_items(query)):
+        for side, segment in enumerate(asked if isinstance(asked, tuple) else (asked,)):
+            if isinstance(segment, Segment):
+                yield item, side, segment
 
 
 def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -115,7 +114,7 @@ def segment_correlation(
 
 
 def replay(
-    run_dir: Path, feedback_type: FeedbackType, answered: Sequence[tuple[Query, Reply]], sizes: Sequence[int]
+    config: dict[str, Any], feedback_type: FeedbackType, answered: Sequence[tuple[Query, Reply]], sizes: Sequence[int]
 ) -> Iterator[tuple[RewardTrainer, int, int]]:
     """A fresh trainer of ``feedback_type`` alone fed the run's answers of it one query at a time, with a training
     round after each, as the learner trains whenever its data changes; yields, each time its items reach the next
@@ -129,11 +128,10 @@ def replay(
     from learner_client.reward.trainer import RewardTrainer, TrainerConfig
     from learner_client.segments import random_rollout_from
 
-    config = json.loads((run_dir / "config.json").read_text())
     own = [(i, q, r) for i, (q, r) in enumerate(answered) if q.feedback_type is feedback_type]
     if not own:
-        raise ValueError(f"{run_dir} answered no {feedback_type.value} query")
-    first = next(s for _, q, _ in own for s in _segments(q))
+        raise ValueError(f"the run answered no {feedback_type.value} query")
+    first = next(s for _, q, _ in own for *_, s in _asked_segments(q))
     if np.asarray(first.actions).dtype.kind in "iu":
         raise ValueError("discrete actions: not replayed here")
     encoder = FeatureEncoder(np.asarray(first.observations).shape[1:], int(np.asarray(first.actions).shape[1]), None)
@@ -154,7 +152,7 @@ def replay(
     wanted = sorted(set(sizes))
     for order, query, reply in own:
         trainer.add(query, reply)
-        pairs.extend((np.asarray(s.observations), np.asarray(s.actions)) for s in _segments(query))
+        pairs.extend((np.asarray(s.observations), np.asarray(s.actions)) for *_, s in _asked_segments(query))
         trainer.train_round()
         items = len(trainer.datasets[feedback_type])
         while wanted and items >= wanted[0]:
@@ -162,12 +160,6 @@ def replay(
             yield trainer, items, order
         if not wanted:
             return
-
-
-def _segments(query: Query) -> list[Segment]:
-    """The segments a query asks about (none for a demonstration's start states)."""
-    return [s for item in asked_items(query) for s in (item if isinstance(item, tuple) else (item,))
-            if isinstance(s, Segment)]  # fmt: skip
 
 
 def measurements(run_dir: Path, feedback_type: FeedbackType, sizes: Sequence[int]) -> Iterator[SizeResult]:
@@ -178,10 +170,9 @@ def measurements(run_dir: Path, feedback_type: FeedbackType, sizes: Sequence[int
     torch.set_num_threads(1)
     config = json.loads((run_dir / "config.json").read_text())
     shift, clip = float(config["reward_shift"]), bool(config["reward_clip"])
-    answered = answered_queries(run_dir)
-    segments = recorded_segments(run_dir, answered)
+    answered, segments = read_run(run_dir)
     last = segments[-TEST_SEGMENTS:]
-    for trainer, items, last_query in replay(run_dir, feedback_type, answered, sizes):
+    for trainer, items, last_query in replay(config, feedback_type, answered, sizes):
         following = [s for s in segments if s.order > last_query][:TEST_SEGMENTS]
         yield SizeResult(items, segment_correlation(trainer, following, shift, clip),
                          segment_correlation(trainer, last, shift, clip))  # fmt: skip
