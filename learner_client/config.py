@@ -248,6 +248,10 @@ class LearnerConfig:
     four measures the gates on every type's items."""
     reward_shift: float = REWARD_SHIFT
     """Added to the standardised joint reward (0: off); keeps being alive worth something."""
+    learn_shift: bool = False
+    """Learn the shift from the answers instead (``--reward-shift`` is then unused): the level at which segments
+    cut short by a fall lose what the answers say their missing steps were worth (``reward/level.py``); 0 until
+    the answers identify it."""
     reward_clip: bool = field(default=False, metadata=option(negate="--no-reward-clip"))
     """Clip the shifted joint reward at 0, so that no step pays less than ending the episode. Off by default: every
     step scored below -shift std then pays the same 0, with nothing to climb out by, and on HalfCheetah-v5 the agent

@@ -83,6 +83,8 @@ class ModelMessage:
     stats_count: float
     gates: tuple[float, ...] | None = None
     """Each trained type's weight from its validation quality (None: all alike)."""
+    level: float | None = None
+    """The survival shift learnt for these models (``reward/level.py``; None: not learnt)."""
 
 
 @dataclass(frozen=True)
@@ -168,6 +170,7 @@ def save_model_message(message: ModelMessage, path: Path) -> None:
                     "input_dim": message.input_dim,
                     "stats_count": message.stats_count,
                     "gates": None if message.gates is None else list(message.gates),
+                    "level": message.level,
                 }
             )
         ),
@@ -201,6 +204,7 @@ def load_model_message(path: Path) -> ModelMessage:
             stats_var=np.array(data["stats_var"]),
             stats_count=float(meta["stats_count"]),
             gates=None if meta.get("gates") is None else tuple(float(g) for g in meta["gates"]),
+            level=None if meta.get("level") is None else float(meta["level"]),
         )
 
 
@@ -213,7 +217,8 @@ def snapshot_from(message: ModelMessage, spec: EncoderSpec) -> RewardSnapshot:
         models.append(model)
     encoder = spec.build()
     encoder.load_state(message.encoder)
-    return RewardSnapshot(message.version, TypedRewardNet(models).eval(), encoder, message.trained, message.gates)
+    return RewardSnapshot(message.version, TypedRewardNet(models).eval(), encoder, message.trained, message.gates,
+                          message.level)  # fmt: skip
 
 
 def publish_message(joint_reward: JointReward, message: ModelMessage, spec: EncoderSpec) -> None:

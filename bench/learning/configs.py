@@ -106,6 +106,9 @@ MODIFIERS: dict[str, list[str]] = {
     # (a model of 8 items validates at 0.05-0.10, so the chooser never asks again): each trained type keeps 5 %
     # of the items (H9's floor, on today's defaults), so every type earns the gate it would have.
     "floor": ["--type-floor", "0.05"],
+    # H9k: the survival shift learnt from the answers about segments cut short by a fall (reward/level.py), in
+    # place of the fixed 2 std: the evidence without a hand-set constant.
+    "learnshift": ["--learn-shift"],
 }
 """Modifiers of the learner's options."""
 

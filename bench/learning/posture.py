@@ -85,9 +85,10 @@ class LearnedReward:
         self.message = load_model_message(run_dir / "reward_models.npz")
         clip = config.get("reward_clip", True)  # runs from before the option were clipped
         self.joint = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
-                                 config["gate_power"], clip)  # fmt: skip
-        self.threshold = -(self.joint.shift or REWARD_SHIFT)
-        self.clipped = bool(self.joint.shift) and clip
+                                 config["gate_power"], clip, config.get("learn_shift", False))  # fmt: skip
+        shift = (self.message.level or 0.0) if self.joint.learn_shift else self.joint.shift
+        self.threshold = -(shift or REWARD_SHIFT)
+        self.clipped = bool(shift) and clip
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray) -> Scored:
         from learner_client.messages import EncoderSpec, publish_message

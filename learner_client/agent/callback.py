@@ -197,6 +197,7 @@ class FeedbackCallback(BaseCallback):
             self.logger.record("oracle/latency_p50_ms", stats.latency_p50_ms)
             self.logger.record("oracle/latency_p99_ms", stats.latency_p99_ms)
         self.logger.record("reward/version", self.joint_reward.version)
+        self.logger.record("reward/shift", self.joint_reward.current_shift)
         for name, value in stats.correlation.items():
             self.logger.record(f"reward/corr_{name}", value)
         for name, value in stats.quality.items():

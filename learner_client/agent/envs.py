@@ -181,7 +181,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.reward_seconds += time.perf_counter() - started
         if self.joint_reward.snapshot is not None:
             self.scored_steps += len(rewards)
-            if self.joint_reward.shift:  # clipped, those steps pay exactly 0
+            if self.joint_reward.current_shift:  # clipped, those steps pay exactly 0
                 self.clipped_steps += int(np.count_nonzero(rewards <= 0.0))
         for info, true_reward in zip(infos, true_rewards, strict=True):
             info["true_reward"] = float(true_reward)

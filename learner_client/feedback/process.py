@@ -215,6 +215,7 @@ class _Child:
                 stats_var=stats.var.copy(),
                 stats_count=float(stats.count),
                 gates=snapshot.gates,
+                level=snapshot.level,
             )
         )
         self.outbox.put(self.stats())

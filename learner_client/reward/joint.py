@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,8 @@ class RewardSnapshot:
         trained: the types that have a trained model, in the order of ``net``'s stack.
         gates: each trained type's weight in the joint reward, from its validation quality
             (``validation.gates``); None weighs all types alike.
+        level: the survival shift the answers imply for these models (``level.py``), in std; None: not learnt
+            (or not yet identified).
     """
 
     version: int
@@ -52,10 +55,17 @@ class RewardSnapshot:
     encoder: FeatureEncoder
     trained: tuple[FeedbackType, ...]
     gates: tuple[float, ...] | None = None
+    level: float | None = None
 
     def predict(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``(B, *obs_shape)``, ``(B, ...)`` -> ``(len(trained), masks, B)`` rewards of the trained types."""
-        features = self.encoder(observations, actions)
+        return self._predict_encoded(self.encoder(observations, actions))
+
+    def predict_raw(self, raw: np.ndarray) -> np.ndarray:
+        """``predict`` of raw features ``(B, d)`` (``FeatureEncoder.raw``, as the training items keep them)."""
+        return self._predict_encoded(((raw - self.encoder.mean) / self.encoder.std).astype(np.float32))
+
+    def _predict_encoded(self, features: np.ndarray) -> np.ndarray:
         if len(features) <= FEW_ROWS:
             return self.net.predict_few(features)
         with torch.inference_mode():
@@ -68,6 +78,7 @@ class JointReward:
     Args:
         combination: average the standardised types, or weight them by inverse uncertainty.
         shift: added to the combined, standardised reward (``REWARD_SHIFT``).
+        learn_shift: add each snapshot's learnt level instead (``level.py``; 0 until the answers identify it).
         clip: clip the shifted reward at 0 (no step pays less than ending the episode).
         gated: weigh each type also by its snapshot's validation gate (``validation.py``).
         gate_power: the gates are raised to this power in the combination (not in the type
@@ -85,6 +96,7 @@ class JointReward:
         gated: bool = True,
         gate_power: float = 1.0,
         clip: bool = True,
+        learn_shift: bool = False,
     ) -> None:
         if gate_power < 0:
             raise ValueError(f"gate_power must be >= 0, got {gate_power}")
@@ -93,6 +105,7 @@ class JointReward:
         self.gated = gated
         self.gate_power = float(gate_power)
         self.clip = clip
+        self.learn_shift = learn_shift
         self._snapshot: RewardSnapshot | None = None
         self._stats: RunningMeanStd | None = None
         self._lock = threading.Lock()
@@ -112,9 +125,7 @@ class JointReward:
     ) -> None:
         """Swap in ``snapshot``, with the standardisation started from its predictions on reference
         pairs (recent agent behaviour), so no step is scored on another model's scale."""
-        stats = RunningMeanStd(shape=(len(snapshot.trained),))
-        if len(reference_observations) and snapshot.trained:
-            stats.update(snapshot.predict(reference_observations, reference_actions).mean(axis=1).T)
+        stats = reference_stats(snapshot, reference_observations, reference_actions)
         with self._lock:
             self._snapshot, self._stats = snapshot, stats
 
@@ -161,6 +172,12 @@ class JointReward:
         """``standardised``'s two arrays and the type weights ``(T,)`` to combine them with (the gates
         to ``gate_power``; None: ungated), all of one snapshot (a publication may swap models between
         two calls)."""
+        z, variance, weights, _ = self._scored(observations, actions, update)
+        return z, variance, weights
+
+    def _scored(
+        self, observations: np.ndarray, actions: np.ndarray, update: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, RewardSnapshot | None]:
         started = time.perf_counter()
         with self._lock:
             snapshot, stats = self._snapshot, self._stats
@@ -168,16 +185,34 @@ class JointReward:
             self.lock_wait_s += time.perf_counter() - started
         if snapshot is None or stats is None or not snapshot.trained:
             empty = np.zeros((0, len(observations)))
-            return empty, empty, None
+            return empty, empty, None, snapshot
         rewards = snapshot.predict(observations, actions)  # (T, M, B)
+        if update:
+            fold(stats, rewards.mean(axis=1).T)
+        return (*self._standardise(snapshot, stats, rewards), snapshot)
+
+    def _standardise(
+        self, snapshot: RewardSnapshot, stats: RunningMeanStd, rewards: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(T, M, B)`` predictions -> standardised means, variances and type weights."""
         mean = rewards.mean(axis=1)
         variance = np.square(rewards - mean[:, None]).mean(axis=1)  # np.var's own checks cost 4x on a step
-        if update:
-            fold(stats, mean.T)
         scale = np.sqrt(stats.var + 1e-8)[:, None]
         gates = self.gates_of(snapshot)
         weights = None if gates is None else gates**self.gate_power
         return (mean - stats.mean[:, None]) / scale, variance / scale**2, weights
+
+    def combined_raw(self, snapshot: RewardSnapshot, stats: RunningMeanStd) -> Callable[[np.ndarray], np.ndarray]:
+        """Raw features ``(N, d)`` -> the unshifted joint reward of ``snapshot`` under ``stats`` (neither
+        published yet: the level is fitted before the snapshot goes out)."""
+
+        def joint(raw: np.ndarray) -> np.ndarray:
+            if not snapshot.trained or not len(raw):
+                return np.zeros(len(raw), np.float32)
+            z, variance, weights = self._standardise(snapshot, stats, snapshot.predict_raw(raw))
+            return combine(z, variance, self.combination, weights)
+
+        return joint
 
     def gates_of(self, snapshot: RewardSnapshot | None) -> np.ndarray | None:
         """``snapshot``'s type gates ``(T,)`` if this joint reward is gated (None: ungated)."""
@@ -186,22 +221,46 @@ class JointReward:
         return np.asarray(snapshot.gates, np.float64)
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray, update: bool = True) -> np.ndarray:
-        z, variance, gates = self.scored(observations, actions, update)
-        return self.shifted(combine(z, variance, self.combination, gates), has_model=len(z) > 0)
+        z, variance, gates, snapshot = self._scored(observations, actions, update)
+        combined = combine(z, variance, self.combination, gates)
+        return self.shifted(combined, has_model=len(z) > 0, shift=self.shift_of(snapshot))
 
     @classmethod
     def of(cls, config: LearnerConfig) -> JointReward:
         """The joint reward a run's settings describe."""
         return cls(config.combination, config.reward_shift, config.gate_by_validation, config.gate_power,
-                   config.reward_clip)  # fmt: skip
+                   config.reward_clip, config.learn_shift)  # fmt: skip
 
-    def shifted(self, joint: np.ndarray, has_model: bool = True) -> np.ndarray:
+    def shift_of(self, snapshot: RewardSnapshot | None) -> float:
+        """The shift ``snapshot``'s steps are paid with: its learnt level (0 while unidentified) when the
+        shift is learnt, else the fixed one."""
+        if not self.learn_shift:
+            return self.shift
+        return 0.0 if snapshot is None or snapshot.level is None else float(snapshot.level)
+
+    @property
+    def current_shift(self) -> float:
+        """The shift of the current snapshot (``shift_of``)."""
+        return self.shift_of(self._snapshot)
+
+    def shifted(self, joint: np.ndarray, has_model: bool = True, shift: float | None = None) -> np.ndarray:
         """``max(joint + shift, 0)``, or ``joint + shift`` unclipped (no shift, ``shift = 0``; zeros
-        before any model)."""
-        if self.shift == 0.0 or not has_model:
+        before any model). ``shift`` None: the current snapshot's (``current_shift``)."""
+        shift = self.current_shift if shift is None else shift
+        if shift == 0.0 or not has_model:
             return joint
-        shifted = joint + self.shift
+        shifted = joint + shift
         return (np.maximum(shifted, 0.0) if self.clip else shifted).astype(np.float32)
+
+
+def reference_stats(
+    snapshot: RewardSnapshot, reference_observations: np.ndarray, reference_actions: np.ndarray
+) -> RunningMeanStd:
+    """Each trained type's standardisation, started from its predictions on reference pairs."""
+    stats = RunningMeanStd(shape=(len(snapshot.trained),))
+    if len(reference_observations) and snapshot.trained:
+        stats.update(snapshot.predict(reference_observations, reference_actions).mean(axis=1).T)
+    return stats
 
 
 def fold(stats: RunningMeanStd, batch: np.ndarray) -> None:

@@ -21,8 +21,9 @@ import numpy as np
 import torch
 
 from common.threads import lower_priority
-from learner_client.reward.joint import JointReward, RewardSnapshot
+from learner_client.reward.joint import JointReward, RewardSnapshot, reference_stats
 from learner_client.reward.labels import RandomRollout, TypeDataset, labelled_items
+from learner_client.reward.level import LevelFit, fit_level
 from learner_client.reward.losses import preference_loss, regression_loss, set_values
 from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from learner_client.reward.validation import gates, validation_quality
@@ -122,6 +123,8 @@ class RewardTrainer:
         self.quality: dict[FeedbackType, float | None] = {}
         """The latest round's validation quality per trained type."""
         self._trained_sizes: dict[FeedbackType, int] = {}
+        self.level: LevelFit | None = None
+        """The latest learnt shift and its sources (``--learn-shift`` only)."""
         self.after_publish: list[Callable[[], None]] = []
         """Run in this thread after each publication (held-out evaluation, replay relabelling)."""
         self.cpu_s = 0.0
@@ -219,7 +222,13 @@ class RewardTrainer:
         type_gates = tuple(float(g) for g in gates(stats.quality, tuple(trained)))
         snapshot = RewardSnapshot(self.version, stacked, copy.deepcopy(self.encoder), tuple(trained), type_gates)
         reference_obs, reference_actions = self.reference()
-        self.joint_reward.publish(snapshot, reference_obs, reference_actions)
+        standardisation = reference_stats(snapshot, reference_obs, reference_actions)
+        if self.joint_reward.learn_shift:
+            self.level = fit_level(self.joint_reward.combined_raw(snapshot, standardisation),
+                                   {t: d.arrays() for t, d in self.datasets.items() if t in trained})  # fmt: skip
+            snapshot = replace(snapshot, level=self.level.level)
+        self.joint_reward.publish_with_stats(snapshot, standardisation.mean, standardisation.var,
+                                             standardisation.count)  # fmt: skip
         for hook in self.after_publish:
             hook()
         stats.seconds = time.monotonic() - started

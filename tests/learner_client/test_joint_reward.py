@@ -255,6 +255,34 @@ def test_unclipped_the_shift_keeps_every_steps_order() -> None:
     assert (built.clip, built.shift, built.gate_power, built.combination) == (False, 1.5, 2.0, config.combination)
 
 
+def test_a_learnt_shift_pays_each_snapshots_own_level_and_nothing_before_it_is_identified() -> None:
+    observations, actions = _pairs(300, seed=5)
+    unshifted, learnt = JointReward(shift=0.0), JointReward(shift=REWARD_SHIFT, clip=False, learn_shift=True)
+    unshifted.publish(_snapshot(), observations, actions)
+    z = unshifted(observations, actions, update=False)
+    learnt.publish(_snapshot(), observations, actions)  # no level yet: the fixed shift is not used either
+    assert learnt.current_shift == 0.0
+    np.testing.assert_allclose(learnt(observations, actions, update=False), z, rtol=1e-6, atol=1e-6)
+    learnt.publish(replace(_snapshot(), level=3.5), observations, actions)
+    assert learnt.current_shift == 3.5 and learnt.shift_of(replace(_snapshot(), level=-1.0)) == -1.0
+    np.testing.assert_allclose(learnt(observations, actions, update=False), z + 3.5, rtol=1e-6, atol=1e-6)
+    fixed = JointReward(shift=1.5, clip=False)
+    fixed.publish(replace(_snapshot(), level=3.5), observations, actions)  # a level is ignored unless learnt
+    assert fixed.current_shift == 1.5
+    assert JointReward.of(LearnerConfig(learn_shift=True)).learn_shift
+
+
+def test_combined_raw_scores_unpublished_models_as_publication_will() -> None:
+    observations, actions = _pairs(200, seed=6)
+    snapshot, published = _snapshot(), JointReward(Combination.INVERSE_VARIANCE, shift=0.0)
+    published.publish(snapshot, observations, actions)
+    stats = published.stats()
+    assert stats is not None
+    raw = snapshot.encoder.raw(observations, actions)
+    scored = JointReward(Combination.INVERSE_VARIANCE).combined_raw(snapshot, stats)(raw)
+    np.testing.assert_allclose(scored, published(observations, actions, update=False), rtol=1e-5, atol=1e-5)
+
+
 def test_a_gate_of_zero_leaves_its_type_out_of_either_combination() -> None:
     z = np.array([[1.0, 2.0], [-5.0, 7.0]])
     variance = np.array([[0.5, 0.5], [0.01, 0.01]])

@@ -60,3 +60,12 @@ def test_the_validation_gates_travel_with_the_models(tmp_path: Path) -> None:
     assert snapshot_from(loaded, EncoderSpec((11,), 3, None)).gates == (0.25, 0.0)
     save_model_message(message(), path)  # ungated (and files written before gates existed)
     assert load_model_message(path).gates is None
+
+
+def test_the_learnt_shift_travels_with_the_models(tmp_path: Path) -> None:
+    path = tmp_path / "reward_models.npz"
+    save_model_message(replace(message(), level=2.75), path)
+    loaded = load_model_message(path)
+    assert loaded.level == 2.75 and snapshot_from(loaded, EncoderSpec((11,), 3, None)).level == 2.75
+    save_model_message(message(), path)  # not learnt (and files written before the level existed)
+    assert load_model_message(path).level is None

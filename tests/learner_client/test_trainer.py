@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from learner_client.config import REWARD_SHIFT
 from learner_client.reward.joint import Combination, JointReward
 from learner_client.reward.labels import PairSet
 from learner_client.reward.losses import regression_loss, set_values
@@ -276,6 +277,67 @@ def test_publication_starts_the_standardisation_on_the_reference_pairs() -> None
     assert np.array_equal(trainer.joint_reward.snapshot.encoder.mean, trainer.encoder.mean)
     assert trainer.joint_reward.snapshot.encoder is not trainer.encoder
     assert not np.allclose(trainer.encoder.std, 1.0)
+
+
+# --- the learnt survival shift ---------------------------------------------------------------
+
+ALIVE = 3.0
+"""What each step alive pays under the answers' reward (Hopper's healthy bonus, here ~0.8 of a step's std)."""
+
+
+def cut_short(segments: list[Segment], seed: int) -> list[Segment]:
+    """Half the segments end early, as an episode's last segment does when the agent falls."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for segment in segments:
+        steps = int(rng.integers(2, STEPS)) if rng.random() < 0.5 else STEPS
+        out.append(Segment(segment.observations[:steps], segment.actions[:steps], START))
+    return out
+
+
+def alive_preference(first: Segment, second: Segment) -> Preference:
+    values = [float((true_reward(s.observations) + ALIVE).sum()) for s in (first, second)]
+    if abs(values[0] - values[1]) < 0.5:
+        return Preference.EQUAL
+    return Preference.FIRST if values[0] > values[1] else Preference.SECOND
+
+
+def test_a_learnt_shift_prices_a_step_alive_as_the_answers_about_segments_cut_short_do() -> None:
+    """Comparisons that prefer the longer of two segments (each step alive pays ``ALIVE``) teach the level:
+    published with the snapshot, it is the intercept of the true reward regressed on the joint reward."""
+    joint = JointReward(learn_shift=True, clip=False)
+    trainer = make_trainer((FeedbackType.COMPARISON,), joint, round_seconds=2.0)
+    segments = cut_short(synthetic_segments(480, seed=21), seed=22)
+    pairs = list(zip(segments[0::2], segments[1::2], strict=True))
+    for i in range(0, len(pairs), 8):
+        chunk = tuple(pairs[i : i + 8])
+        preferences = tuple(alive_preference(a, b) for a, b in chunk)
+        trainer.add(ComparisonQuery(f"c-{i}", ENV, chunk), ComparisonReply(f"c-{i}", "a1", preferences))
+    assert joint.current_shift == 0.0  # nothing learnt yet: no shift assumed
+    for _ in range(4):
+        trainer.train_round()
+    snapshot = joint.snapshot
+    assert snapshot is not None and trainer.level is not None and snapshot.level == trainer.level.level
+    assert set(trainer.level.sources) == {"comparison"}
+    observations, actions = trainer.reference()
+    unshifted = JointReward(shift=0.0)
+    unshifted.publish_with_stats(snapshot, *_stats_of(joint))
+    paid = unshifted(observations, actions, update=False)
+    slope, intercept = np.polyfit(paid, true_reward(observations) + ALIVE, 1)
+    assert slope > 0 and snapshot.level is not None
+    assert abs(snapshot.level - intercept / slope) < 0.3 * abs(intercept / slope), (snapshot.level, intercept / slope)
+    np.testing.assert_allclose(joint(observations, actions, update=False), paid + snapshot.level, atol=1e-5)
+    fixed = make_trainer((FeedbackType.COMPARISON,), JointReward(), max_epochs=2)
+    fixed.add(*next(iter(answered_comparisons(synthetic_segments(16, seed=23), "f"))))
+    fixed.train_round()
+    assert fixed.level is None and fixed.joint_reward.snapshot is not None
+    assert fixed.joint_reward.snapshot.level is None and fixed.joint_reward.current_shift == REWARD_SHIFT
+
+
+def _stats_of(joint: JointReward) -> tuple[np.ndarray, np.ndarray, float]:
+    stats = joint.stats()
+    assert stats is not None
+    return stats.mean.copy(), stats.var.copy(), float(stats.count)
 
 
 # --- malformed replies -----------------------------------------------------------------------
