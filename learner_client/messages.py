@@ -154,6 +154,8 @@ class FeedbackStats:
     """Each type's best loss on its held-out items in the latest round (types with enough items)."""
     epochs: dict[str, int] = field(default_factory=dict)
     """Epochs each type trained in the latest round."""
+    level_sources: dict[str, float] = field(default_factory=dict)
+    """Each type's own fit of the learnt shift in the latest round (``--learn-shift``; types that identify it)."""
     round_seconds: float = 0.0
     """Wall time of the latest training round."""
 

@@ -202,6 +202,8 @@ class FeedbackCallback(BaseCallback):
             self.logger.record(f"reward/corr_{name}", value)
         for name, value in stats.quality.items():
             self.logger.record(f"reward/quality_{name}", value)
+        for name, value in stats.level_sources.items():
+            self.logger.record(f"reward/level_{name}", value)
         for name, value in stats.train_loss.items():
             self.logger.record(f"reward/train_loss_{name}", value)
         for name, value in stats.validation_loss.items():

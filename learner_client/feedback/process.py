@@ -242,6 +242,7 @@ class _Child:
             latency_p99_ms=float(np.percentile(latencies, 99)) if len(latencies) else None,
             correlation=dict(self.evaluation.latest),
             quality={t.value: q for t, q in self.trainer.quality.items() if q is not None},
+            level_sources={} if self.trainer.level is None else self.trainer.level.levels(),
             version=self.trainer.version,
             rounds=len(self.trainer.rounds),
             rejected=self.trainer.rejected,

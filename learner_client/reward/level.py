@@ -63,6 +63,10 @@ class LevelFit:
     level: float | None
     sources: dict[str, tuple[float, int]] = field(default_factory=dict)
 
+    def levels(self) -> dict[str, float]:
+        """Each source's own level, by type name."""
+        return {name: level for name, (level, _) in self.sources.items()}
+
 
 def _set_sums(joint: JointOfFeatures, features: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per padded set ``(N, P, d)`` / ``(N, P)``: the sum of the joint reward over its present pairs, and how many."""

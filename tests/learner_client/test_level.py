@@ -107,7 +107,7 @@ def test_the_pooled_level_reads_padded_items_and_weighs_each_source_by_its_infor
 
     fit = fit_level(joint, {FeedbackType.COMPARISON: comparisons, FeedbackType.DESCRIPTION: descriptions,
                             FeedbackType.DEMONSTRATION: demonstrations})  # fmt: skip
-    assert set(fit.sources) == {"comparison", "description"}
+    assert set(fit.sources) == {"comparison", "description"} and set(fit.levels()) == set(fit.sources)
     (c_level, c_items), (d_level, d_items) = fit.sources["comparison"], fit.sources["description"]
     assert d_items == 60 and c_items <= 300  # the latest RECENT_ITEMS only
     assert fit.level is not None and abs(fit.level - LEVEL) < 0.15 * LEVEL
