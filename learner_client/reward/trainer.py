@@ -124,7 +124,8 @@ class RewardTrainer:
         """The latest round's validation quality per trained type."""
         self._trained_sizes: dict[FeedbackType, int] = {}
         self.level: LevelFit | None = None
-        """The latest learnt shift and its sources (``--learn-shift`` only)."""
+        """The latest fit of the shift and its sources (``--learn-shift`` only)."""
+        self._last_level: float | None = None
         self.after_publish: list[Callable[[], None]] = []
         """Run in this thread after each publication (held-out evaluation, replay relabelling)."""
         self.cpu_s = 0.0
@@ -226,7 +227,12 @@ class RewardTrainer:
         if self.joint_reward.learn_shift:
             self.level = fit_level(self.joint_reward.combined_raw(snapshot, standardisation),
                                    {t: d.arrays() for t, d in self.datasets.items() if t in trained})  # fmt: skip
-            snapshot = replace(snapshot, level=self.level.level)
+            # An agent that stops falling stops sending segments cut short: it keeps the last level identified
+            # (in std, much the same from one snapshot to the next) rather than going back to none, which would
+            # teach it to fall again.
+            if self.level.level is not None:
+                self._last_level = self.level.level
+            snapshot = replace(snapshot, level=self._last_level)
         self.joint_reward.publish_with_stats(snapshot, standardisation.mean, standardisation.var,
                                              standardisation.count)  # fmt: skip
         for hook in self.after_publish:

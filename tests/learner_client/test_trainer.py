@@ -327,6 +327,12 @@ def test_a_learnt_shift_prices_a_step_alive_as_the_answers_about_segments_cut_sh
     assert slope > 0 and snapshot.level is not None
     assert abs(snapshot.level - intercept / slope) < 0.3 * abs(intercept / slope), (snapshot.level, intercept / slope)
     np.testing.assert_allclose(joint(observations, actions, update=False), paid + snapshot.level, atol=1e-5)
+    # The agent stops falling: the latest items are all full length, the fit finds no level, the last one stays.
+    for query, reply in answered_comparisons(synthetic_segments(2 * 160, seed=24), "full"):
+        trainer.add(query, reply)
+    trainer.train_round()
+    assert trainer.level.level is None and joint.version == snapshot.version + 1
+    assert joint.snapshot is not None and joint.snapshot.level == snapshot.level
     fixed = make_trainer((FeedbackType.COMPARISON,), JointReward(), max_epochs=2)
     fixed.add(*next(iter(answered_comparisons(synthetic_segments(16, seed=23), "f"))))
     fixed.train_round()
