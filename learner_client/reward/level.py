@@ -10,7 +10,7 @@ dependence on ``sum(J)`` and on ``length`` gives ``mu / sigma``: the shift that 
 worth what the answers say being alive is worth, in the joint reward's std.
 
 - Comparisons and corrections (both sides sums of per-step rewards): ``P(first) = sigmoid(a * d_sum + b * d_len)``,
-  a logistic fit without intercept; level ``b / a``.
+  a logistic fit without intercept on the pairs of unequal lengths; level ``b / a``.
 - Ratings (a bin of the segment's value): ``rating ~ a * sum + b * length + c``, least squares; level ``b / a``.
 - Descriptions (a cluster's mean reward in the env's units): ``reward ~ a * J + b``; level ``b / a``.
 
@@ -127,9 +127,15 @@ def fit_level(joint: JointOfFeatures, datasets: Mapping[FeedbackType, Mapping[st
             continue
         fitted: tuple[float, int] | None = None
         if feedback_type in PAIRWISE_SEGMENTS:
-            first, first_len = _set_sums(joint, recent["x1"], recent["w1"])
-            second, second_len = _set_sums(joint, recent["x2"], recent["w2"])
-            fitted = logistic_level(first - second, first_len - second_len, recent["y"])
+            # Only pairs of unequal lengths carry the level (and identify both coefficients): the latest of them
+            # alone are scored, half the cost where most segments run their full length, none for corrections.
+            length_diff = (arrays["w1"] > 0).sum(axis=1) - (arrays["w2"] > 0).sum(axis=1)
+            unequal = np.flatnonzero(length_diff)[-RECENT_ITEMS:]
+            if len(unequal) < MIN_INFORMATIVE:
+                continue
+            first, first_len = _set_sums(joint, arrays["x1"][unequal], arrays["w1"][unequal])
+            second, second_len = _set_sums(joint, arrays["x2"][unequal], arrays["w2"][unequal])
+            fitted = logistic_level(first - second, first_len - second_len, arrays["y"][unequal])
         elif feedback_type is FeedbackType.RATING:
             sums, lengths = _set_sums(joint, recent["x1"], recent["w1"])
             fitted = linear_level(sums, lengths, recent["y"])

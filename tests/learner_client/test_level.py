@@ -110,8 +110,8 @@ def test_the_pooled_level_reads_padded_items_and_weighs_each_source_by_its_infor
                             FeedbackType.DEMONSTRATION: demonstrations})  # fmt: skip
     assert set(fit.sources) == {"comparison", "description"} and set(fit.levels()) == set(fit.sources)
     (c_level, c_items), (d_level, d_items) = fit.sources["comparison"], fit.sources["description"]
-    recent = range(n - RECENT_ITEMS, n)  # the latest items only
-    assert d_items == 60 and c_items == sum(lengths[i] != lengths[n + i] for i in recent)
+    unequal = sum(lengths[i] != lengths[n + i] for i in range(n))
+    assert unequal > RECENT_ITEMS and d_items == 60 and c_items == RECENT_ITEMS  # the latest pairs of unequal lengths
     assert fit.level is not None and abs(fit.level - LEVEL) < 0.15 * LEVEL
     assert np.isclose(fit.level, (c_level * c_items + d_level * d_items) / (c_items + d_items))
     assert fit_level(joint, {FeedbackType.DEMONSTRATION: demonstrations}).level is None

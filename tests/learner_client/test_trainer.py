@@ -327,12 +327,44 @@ def test_a_learnt_shift_prices_a_step_alive_as_the_answers_about_segments_cut_sh
     assert slope > 0 and snapshot.level is not None
     assert abs(snapshot.level - intercept / slope) < 0.3 * abs(intercept / slope), (snapshot.level, intercept / slope)
     np.testing.assert_allclose(joint(observations, actions, update=False), paid + snapshot.level, atol=1e-5)
-    # The agent stops falling: the latest items are all full length, the fit finds no level, the last one stays.
+    # The agent stops falling: its latest comparisons are all of full length, and the level still comes from the
+    # latest pairs of unequal lengths, scored by the new models.
     for query, reply in answered_comparisons(synthetic_segments(2 * 160, seed=24), "full"):
         trainer.add(query, reply)
     trainer.train_round()
-    assert trainer.level.level is None and joint.version == snapshot.version + 1
-    assert joint.snapshot is not None and joint.snapshot.level == snapshot.level
+    assert trainer.level.level is not None and joint.version == snapshot.version + 1
+    assert joint.snapshot is not None and joint.snapshot.level == trainer.level.level
+    assert abs(trainer.level.level - snapshot.level) < 0.3 * abs(snapshot.level)
+
+
+def alive_rating(segment: Segment, low: float = -60.0, high: float = 140.0) -> int:
+    """1-10 from the segment's value, each step alive paying ``ALIVE`` (equal bins over ``low``-``high``)."""
+    value = float((true_reward(segment.observations) + ALIVE).sum())
+    return int(np.clip(1 + np.floor(10 * (value - low) / (high - low)), 1, 10))
+
+
+def test_a_learnt_shift_stays_when_the_latest_items_no_longer_identify_it() -> None:
+    """Ratings identify the level while segments are cut short; once the latest ratings are all of full length
+    none is found, and the snapshot keeps the last one (going back to none would teach the agent to fall again)."""
+    joint = JointReward(learn_shift=True, clip=False)
+    trainer = make_trainer((FeedbackType.RATING,), joint, round_seconds=2.0)
+
+    def rate(segments: list[Segment], prefix: str) -> None:
+        for i in range(0, len(segments), 8):
+            chunk = tuple(segments[i : i + 8])
+            ratings = tuple(alive_rating(s) for s in chunk)
+            trainer.add(RatingQuery(f"{prefix}-{i}", ENV, chunk), RatingReply(f"{prefix}-{i}", "a1", ratings))
+
+    rate(cut_short(synthetic_segments(160, seed=31), seed=32), "cut")
+    for _ in range(3):
+        trainer.train_round()
+    assert trainer.level is not None and trainer.level.level is not None
+    identified = trainer.level.level
+    assert joint.snapshot is not None and joint.snapshot.level == identified
+    rate(synthetic_segments(160, seed=33), "full")
+    trainer.train_round()
+    assert trainer.level.level is None and set(trainer.level.sources) == set()
+    assert joint.snapshot is not None and joint.snapshot.version == 4 and joint.snapshot.level == identified
     fixed = make_trainer((FeedbackType.COMPARISON,), JointReward(), max_epochs=2)
     fixed.add(*next(iter(answered_comparisons(synthetic_segments(16, seed=23), "f"))))
     fixed.train_round()
