@@ -33,8 +33,8 @@ description rows) a source needs before its level counts."""
 
 RECENT_ITEMS = 150
 """Each source's latest items only: the level is that of the agent's behaviour now, and scoring costs. With
-Walker2d-v5 mix's last models (six types) a fit on the latest 150 of each took 1.1 CPU s (2.3 on 300: 300 pairs
-of 50 steps are 30k scored rows); a 500k run publishes 20-40 snapshots."""
+six types' final models (Walker2d-v5, Hopper-v5 mixes) a fit took 0.9 CPU s (2.3 on the latest 300 of every type:
+300 pairs of 50 steps are 30k scored rows); a 500k run publishes 20-40 snapshots."""
 
 MAX_LEVEL = 10.0
 """Largest learnt shift either way, in std: beyond it one step alive would outweigh any behaviour."""
