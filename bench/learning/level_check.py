@@ -4,7 +4,8 @@ its recorded true returns imply.
 ``--learn-shift`` fits the level at which segments cut short by a fall lose what the answers say their missing
 steps were worth (``learner_client/reward/level.py``). This refits it offline on a finished run of any config: the
 run's last published models (``reward_models.npz``, combined and gated as the run's settings say), its own answered
-items of each type, read as the trainer reads them (its latest ``RECENT_ITEMS`` per type). The reference is the
+items of each type, read as the trainer reads them (``fit_level``: the latest pairs of unequal lengths, the latest
+ratings and descriptions). The reference is the
 level the true reward has in the same units: each recorded segment's true return regressed on its summed joint
 reward and its length (``return ~ sigma * sum(J) + mu * length``: ``mu / sigma``), over the run's last segments.
 
@@ -36,7 +37,7 @@ class LevelCheck:
     learnt: float | None
     sources: dict[str, tuple[float, int]]
     true_level: float | None
-    fixed_shift: float
+    paid_shift: float
     """The shift the run itself was paid with (its ``--reward-shift``, or its own learnt level)."""
 
 
@@ -80,8 +81,7 @@ def check(run_dir: Path) -> LevelCheck:
     if len(set(lengths.tolist())) > 1:
         (sigma, mu), *_ = np.linalg.lstsq(np.stack([sums, lengths], axis=1), returns, rcond=None)
         true_level = float(mu / sigma) if sigma > 0 else None
-    paid = joint.shift_of(snapshot)
-    return LevelCheck(run_dir, fit.level, dict(fit.sources), true_level, paid)
+    return LevelCheck(run_dir, fit.level, dict(fit.sources), true_level, joint.shift_of(snapshot))
 
 
 def _shown(value: float | None) -> str:
@@ -91,7 +91,7 @@ def _shown(value: float | None) -> str:
 def row(result: LevelCheck) -> str:
     sources = ", ".join(f"{name} {level:.2f} ({n})" for name, (level, n) in sorted(result.sources.items())) or "-"
     return (f"| `{result.run_dir}` | {_shown(result.learnt)} | {sources} | {_shown(result.true_level)} | "
-            f"{result.fixed_shift:g} |")  # fmt: skip
+            f"{result.paid_shift:g} |")  # fmt: skip
 
 
 HEADER = ["| run | learnt level | each source (informative items) | true level | shift paid |", "|---|---|---|---|---|"]
