@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,8 @@ class LevelCheck:
     true_level: float | None
     paid_shift: float
     """The shift the run itself was paid with (its ``--reward-shift``, or its own learnt level)."""
+    fit_cpu_s: float
+    """CPU time of the fit (what the trainer spends on each publication with these models and items)."""
 
 
 def check(run_dir: Path) -> LevelCheck:
@@ -72,7 +75,9 @@ def check(run_dir: Path) -> LevelCheck:
             datasets[feedback_type] = TypeDataset(feedback_type, int(config["segment_length"]), snapshot.encoder.dim)
         datasets[feedback_type].add(labelled_items(query, reply, snapshot.encoder))
     combined = joint.combined_raw(snapshot, stats)
+    started = time.process_time()
     fit = fit_level(combined, {t: d.arrays() for t, d in datasets.items()})
+    fit_cpu_s = time.process_time() - started
     last = segments[-TRUE_SEGMENTS:]
     sums = np.array([combined(snapshot.encoder.raw(s.observations, s.actions)).sum() for s in last])
     lengths = np.array([len(s.observations) for s in last], np.float64)
@@ -81,7 +86,7 @@ def check(run_dir: Path) -> LevelCheck:
     if len(set(lengths.tolist())) > 1:
         (sigma, mu), *_ = np.linalg.lstsq(np.stack([sums, lengths], axis=1), returns, rcond=None)
         true_level = float(mu / sigma) if sigma > 0 else None
-    return LevelCheck(run_dir, fit.level, dict(fit.sources), true_level, joint.shift_of(snapshot))
+    return LevelCheck(run_dir, fit.level, dict(fit.sources), true_level, joint.shift_of(snapshot), fit_cpu_s)
 
 
 def _shown(value: float | None) -> str:
@@ -91,10 +96,13 @@ def _shown(value: float | None) -> str:
 def row(result: LevelCheck) -> str:
     sources = ", ".join(f"{name} {level:.2f} ({n})" for name, (level, n) in sorted(result.sources.items())) or "-"
     return (f"| `{result.run_dir}` | {_shown(result.learnt)} | {sources} | {_shown(result.true_level)} | "
-            f"{result.paid_shift:g} |")  # fmt: skip
+            f"{result.paid_shift:g} | {result.fit_cpu_s:.2f} |")  # fmt: skip
 
 
-HEADER = ["| run | learnt level | each source (informative items) | true level | shift paid |", "|---|---|---|---|---|"]
+HEADER = [
+    "| run | learnt level | each source (informative items) | true level | shift paid | fit CPU s |",
+    "|---|---|---|---|---|---|",
+]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -67,6 +67,7 @@ def test_the_learnt_level_of_a_run_matches_the_level_of_its_true_returns(tmp_pat
     assert result.true_level is not None and abs(result.true_level - expected) < 1e-3  # exact: J is x0's own scale
     assert result.learnt is not None and abs(result.learnt - expected) < 0.2 * expected, result.learnt
     assert set(result.sources) == {"comparison"} and result.paid_shift == 1.0  # the run paid its own level
+    assert result.fit_cpu_s > 0.0
 
 
 def test_not_a_run_is_a_clear_error_and_the_table_is_written(
