@@ -252,6 +252,10 @@ class LearnerConfig:
     """Learn the shift from the answers instead (``--reward-shift`` is then unused): the level at which segments
     cut short by a fall lose what the answers say their missing steps were worth (``reward/level.py``); 0 until
     the answers identify it."""
+    shift_after_termination: bool = field(default=True, metadata=option(negate="--no-shift-after-termination"))
+    """With ``--learn-shift``: fit and pay the level only once an episode of the agent's has been seen to end by
+    termination (a fall). Where episodes only end at the time limit a constant bonus changes no policy
+    (diagnosis.md H9l)."""
     reward_clip: bool = field(default=False, metadata=option(negate="--no-reward-clip"))
     """Clip the shifted joint reward at 0, so that no step pays less than ending the episode. Off by default: every
     step scored below -shift std then pays the same 0, with nothing to climb out by, and on HalfCheetah-v5 the agent

@@ -107,8 +107,11 @@ MODIFIERS: dict[str, list[str]] = {
     # of the items (H9's floor, on today's defaults), so every type earns the gate it would have.
     "floor": ["--type-floor", "0.05"],
     # H9k: the survival shift learnt from the answers about segments cut short by a fall (reward/level.py), in
-    # place of the fixed 2 std: the evidence without a hand-set constant.
-    "learnshift": ["--learn-shift"],
+    # place of the fixed 2 std: the evidence without a hand-set constant. Paid from the first fit, as it was then.
+    "learnshift": ["--learn-shift", "--no-shift-after-termination"],
+    # H9l: the same, fitted and paid only once an episode has been seen to end by termination: on HalfCheetah-v5,
+    # which never ends one, H9k's level came from descriptions alone and drifted 1.3-3.3 std between snapshots.
+    "termshift": ["--learn-shift"],
 }
 """Modifiers of the learner's options."""
 

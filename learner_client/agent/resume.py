@@ -41,10 +41,15 @@ BEFORE_THE_SETTING: dict[str, Any] = {
     "reward_clip": True,  # the survival shift was clipped at 0 until H9g
     "gate_types": [t.value for t in FeedbackType],  # the gates were measured on every type's items until H9g
     "type_progress": False,  # the chooser had no progress factor until H9i
+    "shift_after_termination": False,  # a learnt shift was paid from the first fit until H9l
 }
 """What a run whose ``config.json`` predates a setting did, where today's default does otherwise (``config.json``
 form): resumed with today's default, such a run would switch silently. A setting whose default changes after it
 came needs an entry here."""
+
+ONLY_WITH: dict[str, str] = {"shift_after_termination": "learn_shift"}
+"""Settings that change nothing unless another is on: changing one is free where that one is off, in the run and
+now (a fixed-shift run that predates ``shift_after_termination`` resumes without being asked)."""
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,8 @@ def changed_settings(config: LearnerConfig) -> tuple[list[SettingChange], list[S
         if known and ran == value:
             continue
         change = SettingChange(name, ran, value, recorded=recorded)
-        free_here = name in FREE_TO_CHANGE or (true_run and name not in AGENT_SETTINGS)
+        moot = name in ONLY_WITH and not saved.get(ONLY_WITH[name]) and not now.get(ONLY_WITH[name])
+        free_here = name in FREE_TO_CHANGE or moot or (true_run and name not in AGENT_SETTINGS)
         (free if free_here or not known else defining).append(change)
     return defining, free
 

@@ -147,8 +147,10 @@ class _Child:
                 seed=config.seed,
                 gate_on_own_items=config.gate_on_own_items,
                 gate_types=config.gate_types,
+                shift_after_termination=config.shift_after_termination,
             ),
         )
+        self.trainer.terminations_seen = self.store.has_termination()  # a resumed run has seen its agent fall
         for answered in self.store.answers():  # a resumed run learns from what it was told before
             self.trainer.inbox.put((answered.query, answered.reply))
         self.dispatcher = QueryDispatcher(
@@ -271,6 +273,8 @@ class _Child:
                 match message:
                     case NewSegment(recorded=recorded):
                         self.pool.add(recorded)
+                        if recorded.terminated:
+                            self.trainer.terminations_seen = True
                     case StepReached(step=step):
                         self.planner.request(step)
                     case Stop():

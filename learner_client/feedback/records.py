@@ -429,6 +429,11 @@ class FeedbackStore:
             for query_id, item, side, step, rewards, next_obs, terminated, truncated in rows
         }
 
+    def has_termination(self) -> bool:
+        """Whether a kept recording ended its episode by termination (a resumed run has seen the agent fall)."""
+        with self._lock:
+            return self._db.execute("SELECT 1 FROM recordings WHERE terminated = 1 LIMIT 1").fetchone() is not None
+
     def answerer_statuses(self) -> list[SeenStatus]:
         """Every status ``add_answerer_status`` kept, in the order they were read."""
         with self._lock:

@@ -59,6 +59,10 @@ class TrainerConfig:
     gate_types: tuple[FeedbackType, ...] = AGENT_SEGMENT_TYPES
     """The types whose items the gates are measured on (``validation_quality``'s ``on``; the learner's default);
     a run that asks none of them measures them on every type's items."""
+    shift_after_termination: bool = True
+    """With a learnt shift, fit and pay it only once an episode has been seen to end by termination
+    (``RewardTrainer.terminations_seen``): where none ends so (HalfCheetah-v5) a constant on every step changes no
+    policy, and the level fitted from descriptions alone drifted 1.3-3.3 std between snapshots (diagnosis.md H9k)."""
     seed: int = 0
 
 
@@ -126,6 +130,9 @@ class RewardTrainer:
         self.level: LevelFit | None = None
         """The latest fit of the shift and its sources (``--learn-shift`` only)."""
         self._last_level: float | None = None
+        self.terminations_seen = False
+        """Whether a segment of the agent's has ended its episode by termination (set by the feedback process, from
+        its segments and, on resume, its store): the learnt shift is fitted only then (``shift_after_termination``)."""
         self.after_publish: list[Callable[[], None]] = []
         """Run in this thread after each publication (held-out evaluation, replay relabelling)."""
         self.cpu_s = 0.0
@@ -224,7 +231,7 @@ class RewardTrainer:
         snapshot = RewardSnapshot(self.version, stacked, copy.deepcopy(self.encoder), tuple(trained), type_gates)
         reference_obs, reference_actions = self.reference()
         standardisation = reference_stats(snapshot, reference_obs, reference_actions)
-        if self.joint_reward.learn_shift:
+        if self.joint_reward.learn_shift and (self.terminations_seen or not self.config.shift_after_termination):
             self.level = fit_level(self.joint_reward.combined_raw(snapshot, standardisation),
                                    {t: d.arrays() for t, d in self.datasets.items() if t in trained})  # fmt: skip
             # An agent that stops falling stops sending segments cut short: it keeps the last level identified

@@ -380,11 +380,14 @@ def _recorded(seed: int, ended: bool = False) -> RecordedSegment:
 def test_recordings_are_kept_per_item_and_side(store: FeedbackStore) -> None:
     items = [(_recorded(1), _recorded(2, ended=True)), (_recorded(3), _recorded(4))]
     query = ComparisonQuery("c", ENV, pairs=tuple((a.segment, b.segment) for a, b in items))
+    store.add_recordings(ComparisonQuery("c0", ENV, pairs=query.pairs[1:]), items[1:])
+    assert not store.has_termination()  # a resumed run has seen its agent fall only if a recording says so
     store.add_recordings(query, items)
+    assert store.has_termination()
     demonstration = DemonstrationQuery("d", ENV, starts=(items[0][0].segment.start,), horizon=4)
     store.add_recordings(demonstration, [(items[0][0],)])  # asks about a start state: nothing to keep
     kept = store.recordings()
-    assert sorted(kept) == [("c", 0, 0), ("c", 0, 1), ("c", 1, 0), ("c", 1, 1)]
+    assert sorted(kept) == [("c", 0, 0), ("c", 0, 1), ("c", 1, 0), ("c", 1, 1), ("c0", 0, 0), ("c0", 0, 1)]
     for item, pair in enumerate(items):
         for side, recorded in enumerate(pair):
             recording = kept[("c", item, side)]

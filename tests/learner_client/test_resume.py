@@ -104,6 +104,23 @@ def test_a_predated_setting_whose_default_changed_since_is_what_the_run_did_then
     assert [(c.name, c.run, c.now, c.recorded) for c in defining] == [("reward_clip", True, False, False)]
 
 
+def test_a_setting_that_only_qualifies_another_is_free_while_that_one_is_off(tmp_path: Path) -> None:
+    """Learnt-shift runs before H9l paid the level from the first fit: resumed with today's default they would
+    wait for a fall, so they are asked; a fixed-shift run of that time is not, as the setting changes nothing there."""
+    (tmp_path / "fixed").mkdir(), (tmp_path / "learnt").mkdir()
+    fixed = started_run(tmp_path / "fixed")
+    _predating(fixed, "shift_after_termination")
+    (change,) = check_resume(fixed)
+    assert (change.name, change.run, change.now, change.recorded) == ("shift_after_termination", False, True, False)
+    learnt = started_run(tmp_path / "learnt", learn_shift=True)
+    _predating(learnt, "shift_after_termination")
+    with pytest.raises(ChangedSettingsError, match="--shift-after-termination"):
+        check_resume(learnt)
+    assert check_resume(replace(learnt, shift_after_termination=False)) == []
+    with pytest.raises(ChangedSettingsError, match="--learn-shift"):  # turning the qualified one on is still asked
+        check_resume(replace(fixed, learn_shift=True))
+
+
 def test_a_true_reward_run_is_defined_by_its_agent_alone(tmp_path: Path) -> None:
     run = started_run(tmp_path, reward=RewardSource.TRUE, reward_clip=True)
     assert [c.name for c in check_resume(replace(run, reward_clip=False, budget=5))] == ["budget", "reward_clip"]
