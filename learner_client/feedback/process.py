@@ -270,20 +270,26 @@ class _Child:
                 message: ToFeedback | None = None
                 with contextlib.suppress(queue.Empty):
                     message = inbox.get(timeout=0.5)
-                match message:
-                    case NewSegment(recorded=recorded):
-                        self.pool.add(recorded)
-                        if recorded.terminated:
-                            self.trainer.terminations_seen = True
-                    case StepReached(step=step):
-                        self.planner.request(step)
-                    case Stop():
-                        break
+                if not self.take(message):
+                    break
                 if time.monotonic() - last_stats > 2.0:
                     last_stats = time.monotonic()
                     self.outbox.put(self.stats())
         finally:
             self.shut_down()
+
+    def take(self, message: ToFeedback | None) -> bool:
+        """Act on one message from the agent's process; False on ``Stop``."""
+        match message:
+            case NewSegment(recorded=recorded):
+                self.pool.add(recorded)
+                if recorded.terminated:  # the agent has fallen: a learnt shift now prices something
+                    self.trainer.terminations_seen = True
+            case StepReached(step=step):
+                self.planner.request(step)
+            case Stop():
+                return False
+        return True
 
     def shut_down(self) -> None:
         """Stop asking, take in the answers that arrived, send the last counters: within ``SHUTDOWN_S``."""
