@@ -249,9 +249,9 @@ class LearnerConfig:
     reward_shift: float = REWARD_SHIFT
     """Added to the standardised joint reward (0: off); keeps being alive worth something."""
     learn_shift: bool = False
-    """Learn the shift from the answers instead (``--reward-shift`` is then unused): the level at which segments
-    cut short by a fall lose what the answers say their missing steps were worth (``reward/level.py``); 0 until
-    the answers identify it."""
+    """Learn the shift from the answers instead: the level at which segments cut short by a fall lose what the
+    answers say their missing steps were worth (``reward/level.py``); ``--reward-shift`` is paid until the answers
+    identify it (and where no episode ends by termination, ``shift_after_termination``)."""
     shift_after_termination: bool = field(default=True, metadata=option(negate="--no-shift-after-termination"))
     """With ``--learn-shift``: fit and pay the level only once an episode of the agent's has been seen to end by
     termination (a fall). Where episodes only end at the time limit a constant bonus changes no policy

@@ -107,11 +107,16 @@ MODIFIERS: dict[str, list[str]] = {
     # of the items (H9's floor, on today's defaults), so every type earns the gate it would have.
     "floor": ["--type-floor", "0.05"],
     # H9k: the survival shift learnt from the answers about segments cut short by a fall (reward/level.py), in
-    # place of the fixed 2 std: the evidence without a hand-set constant. Paid from the first fit, as it was then.
-    "learnshift": ["--learn-shift", "--no-shift-after-termination"],
-    # H9l: the same, fitted and paid only once an episode has been seen to end by termination: on HalfCheetah-v5,
-    # which never ends one, H9k's level came from descriptions alone and drifted 1.3-3.3 std between snapshots.
-    "termshift": ["--learn-shift"],
+    # place of the fixed 2 std: the evidence without a hand-set constant. As it ran: fitted from the first snapshot,
+    # 0 until identified (its records' args predate both flags).
+    "learnshift": ["--learn-shift", "--no-shift-after-termination", "--reward-shift", "0"],
+    # H9l: the same, fitted only once an episode has been seen to end by termination: on HalfCheetah-v5, which never
+    # ends one, H9k's level came from descriptions alone and drifted 1.3-3.3 std between snapshots. As it ran: 0
+    # until identified, so 0 throughout on HalfCheetah-v5.
+    "termshift": ["--learn-shift", "--reward-shift", "0"],
+    # H9l's candidate: the fixed shift until the answers identify the level after a fall, then the learnt level. On
+    # HalfCheetah-v5 it pays the fixed 2 throughout, exactly as the default does.
+    "fallshift": ["--learn-shift"],
 }
 """Modifiers of the learner's options."""
 

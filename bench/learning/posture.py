@@ -86,7 +86,7 @@ class LearnedReward:
         clip = config.get("reward_clip", True)  # runs from before the option were clipped
         self.joint = JointReward(config["combination"], config["reward_shift"], config["gate_by_validation"],
                                  config["gate_power"], clip, config.get("learn_shift", False))  # fmt: skip
-        shift = (self.message.level or 0.0) if self.joint.learn_shift else self.joint.shift
+        shift = self.joint.shift_for(self.message.level)
         self.threshold = -(shift or REWARD_SHIFT)
         self.clipped = bool(shift) and clip
 

@@ -78,7 +78,8 @@ class JointReward:
     Args:
         combination: average the standardised types, or weight them by inverse uncertainty.
         shift: added to the combined, standardised reward (``REWARD_SHIFT``).
-        learn_shift: add each snapshot's learnt level instead (``level.py``; 0 until the answers identify it).
+        learn_shift: add each snapshot's learnt level instead (``level.py``), where the answers identified one
+            (``shift`` until then).
         clip: clip the shifted reward at 0 (no step pays less than ending the episode).
         gated: weigh each type also by its snapshot's validation gate (``validation.py``).
         gate_power: the gates are raised to this power in the combination (not in the type
@@ -232,11 +233,14 @@ class JointReward:
                    config.reward_clip, config.learn_shift)  # fmt: skip
 
     def shift_of(self, snapshot: RewardSnapshot | None) -> float:
-        """The shift ``snapshot``'s steps are paid with: its learnt level (0 while unidentified) when the
-        shift is learnt, else the fixed one."""
-        if not self.learn_shift:
-            return self.shift
-        return 0.0 if snapshot is None or snapshot.level is None else float(snapshot.level)
+        """The shift ``snapshot``'s steps are paid with (``shift_for`` its level)."""
+        return self.shift_for(None if snapshot is None else snapshot.level)
+
+    def shift_for(self, level: float | None) -> float:
+        """The shift paid with a snapshot of learnt level ``level``: that level when the shift is learnt and
+        the answers identified one, else the fixed ``shift`` (where no episode ends by termination the level is
+        never fitted, and there the fixed shift, a constant on every step, is what the default pays)."""
+        return float(level) if self.learn_shift and level is not None else self.shift
 
     @property
     def current_shift(self) -> float:

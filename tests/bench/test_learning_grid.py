@@ -26,8 +26,9 @@ def test_configs_compose_with_modifiers_and_name_what_is_unknown() -> None:
     assert config_args("mix+shift0")[-2:] == ["--reward-shift", "0"]
     assert config_args("mix_gate_agent+noclip")[-1] == "--no-reward-clip"
     assert config_args("mix+floor") == ["--types", "all", "--type-floor", "0.05"]
-    assert config_args("mix+learnshift") == ["--types", "all", "--learn-shift", "--no-shift-after-termination"]
-    assert config_args("mix+termshift") == ["--types", "all", "--learn-shift"]
+    assert config_args("mix+learnshift")[2:] == ["--learn-shift", "--no-shift-after-termination", "--reward-shift", "0"]
+    assert config_args("mix+termshift")[2:] == ["--learn-shift", "--reward-shift", "0"]
+    assert config_args("mix+fallshift") == ["--types", "all", "--learn-shift"]
     # the configs that ran before a default changed pin the default of their time
     for before in ("mix_before_h9i", "mix_before_h7", "mix_agent_types", "mix_gate_agent+noclip"):
         assert "--no-type-progress" in config_args(before)

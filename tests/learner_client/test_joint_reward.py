@@ -255,14 +255,17 @@ def test_unclipped_the_shift_keeps_every_steps_order() -> None:
     assert (built.clip, built.shift, built.gate_power, built.combination) == (False, 1.5, 2.0, config.combination)
 
 
-def test_a_learnt_shift_pays_each_snapshots_own_level_and_nothing_before_it_is_identified() -> None:
+def test_a_learnt_shift_pays_each_snapshots_own_level_and_the_fixed_shift_before_it_is_identified() -> None:
     observations, actions = _pairs(300, seed=5)
     unshifted, learnt = JointReward(shift=0.0), JointReward(shift=REWARD_SHIFT, clip=False, learn_shift=True)
     unshifted.publish(_snapshot(), observations, actions)
     z = unshifted(observations, actions, update=False)
-    learnt.publish(_snapshot(), observations, actions)  # no level yet: the fixed shift is not used either
-    assert learnt.current_shift == 0.0
-    np.testing.assert_allclose(learnt(observations, actions, update=False), z, rtol=1e-6, atol=1e-6)
+    learnt.publish(_snapshot(), observations, actions)  # no level yet (none fitted where nothing ends early)
+    assert learnt.current_shift == REWARD_SHIFT
+    np.testing.assert_allclose(learnt(observations, actions, update=False), z + REWARD_SHIFT, rtol=1e-6, atol=1e-6)
+    nothing_before = JointReward(shift=0.0, clip=False, learn_shift=True)  # H9k-H9l's runs: 0 until identified
+    nothing_before.publish(_snapshot(), observations, actions)
+    np.testing.assert_allclose(nothing_before(observations, actions, update=False), z, rtol=1e-6, atol=1e-6)
     learnt.publish(replace(_snapshot(), level=3.5), observations, actions)
     assert learnt.current_shift == 3.5 and learnt.shift_of(replace(_snapshot(), level=-1.0)) == -1.0
     np.testing.assert_allclose(learnt(observations, actions, update=False), z + 3.5, rtol=1e-6, atol=1e-6)

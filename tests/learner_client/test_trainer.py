@@ -305,7 +305,7 @@ def alive_preference(first: Segment, second: Segment) -> Preference:
 def test_a_learnt_shift_prices_a_step_alive_as_the_answers_about_segments_cut_short_do() -> None:
     """Comparisons that prefer the longer of two segments (each step alive pays ``ALIVE``) teach the level:
     published with the snapshot, it is the intercept of the true reward regressed on the joint reward."""
-    joint = JointReward(learn_shift=True, clip=False)
+    joint = JointReward(shift=0.0, learn_shift=True, clip=False)
     trainer = make_trainer((FeedbackType.COMPARISON,), joint, round_seconds=2.0)
     trainer.terminations_seen = True
     segments = cut_short(synthetic_segments(480, seed=21), seed=22)
@@ -340,14 +340,15 @@ def test_a_learnt_shift_prices_a_step_alive_as_the_answers_about_segments_cut_sh
 
 def test_a_learnt_shift_waits_for_an_episode_ended_by_termination() -> None:
     """Where no episode has been seen to end by termination, a constant on every step changes no policy: nothing is
-    fitted and nothing paid, until the feedback process reports a fall; ``shift_after_termination`` off fits at once."""
+    fitted and the fixed shift is paid, until the feedback process reports a fall; ``shift_after_termination`` off
+    fits at once."""
     segments = cut_short(synthetic_segments(480, seed=21), seed=22)
     chunks = [tuple(zip(segments[i : i + 16 : 2], segments[i + 1 : i + 16 : 2], strict=True))
               for i in range(0, len(segments), 16)]  # fmt: skip
     pairs = [(ComparisonQuery(f"c-{i}", ENV, chunk),
               ComparisonReply(f"c-{i}", "a1", tuple(alive_preference(*p) for p in chunk)))
              for i, chunk in enumerate(chunks)]  # fmt: skip
-    waiting, at_once = JointReward(learn_shift=True, clip=False), JointReward(learn_shift=True, clip=False)
+    waiting, at_once = JointReward(learn_shift=True, clip=False), JointReward(shift=0.0, learn_shift=True, clip=False)
     trainers = (make_trainer((FeedbackType.COMPARISON,), waiting, round_seconds=1.0),
                 make_trainer((FeedbackType.COMPARISON,), at_once, round_seconds=1.0,
                              shift_after_termination=False))  # fmt: skip
@@ -357,7 +358,7 @@ def test_a_learnt_shift_waits_for_an_episode_ended_by_termination() -> None:
         for _ in range(3):
             trainer.train_round()
     assert trainers[0].level is None and waiting.snapshot is not None and waiting.snapshot.level is None
-    assert waiting.current_shift == 0.0
+    assert waiting.current_shift == REWARD_SHIFT  # the fixed shift meanwhile: a constant where nothing ends early
     assert trainers[1].level is not None and at_once.snapshot is not None and at_once.snapshot.level is not None
     trainers[0].terminations_seen = True
     trainers[0].train_round()
@@ -374,7 +375,7 @@ def alive_rating(segment: Segment, low: float = -60.0, high: float = 140.0) -> i
 def test_a_learnt_shift_stays_when_the_latest_items_no_longer_identify_it() -> None:
     """Ratings identify the level while segments are cut short; once the latest ratings are all of full length
     none is found, and the snapshot keeps the last one (going back to none would teach the agent to fall again)."""
-    joint = JointReward(learn_shift=True, clip=False)
+    joint = JointReward(shift=0.0, learn_shift=True, clip=False)
     trainer = make_trainer((FeedbackType.RATING,), joint, round_seconds=2.0)
     trainer.terminations_seen = True
 
