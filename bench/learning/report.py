@@ -31,6 +31,9 @@ SINGLE_TYPE_MODIFIERS = ("clip",)
 MIX_CONFIGS = ("mix", "mix_before_h9i", "mix_before_h9g")
 """The uncertainty-weighted mixes the targets judge: today's default and those before H9i and H9g, each under its
 name."""
+GRID_ENVS = ("HalfCheetah-v5", "Walker2d-v5")
+"""The environments the issue's 500k return targets name; another (Hopper-v5, for the survival shift) is reported
+beside them, its speed judged with every learned cell's, its returns not."""
 FULL_SEEDS = 3
 """Seeds per config the issue's grid asks for: a target judged on fewer is marked "so far"."""
 SPEED_TARGET = 0.8
@@ -306,6 +309,9 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
     lines, near_true = [], []
     for env, configs in table.items():
         true = configs.get("true")
+        if env not in GRID_ENVS:
+            lines.append(f"{env}: reported, not judged (the return targets name {' and '.join(GRID_ENVS)}).")
+            continue
         if true is None or true["iqm"] <= 0:
             lines.append(f"{env}: no true-reward cell, no ratios.")
             continue

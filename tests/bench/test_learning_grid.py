@@ -305,6 +305,15 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
         "Walker2d-v5 comparison: without the shift 5 (1 seed, 0.01x true), with it not recorded.",
     ]
     del table["Walker2d-v5"]
+    # an environment the return targets do not name is reported beside them; its speed counts with every cell's
+    table["Hopper-v5"] = {"true": row(1000, 3), "rating+clip": row(300, 1),
+                          "mix": {**row(2000, 3), "speed_ratios": [0.5]}}  # fmt: skip
+    lines = targets(table)  # type: ignore[arg-type]
+    assert "Hopper-v5: reported, not judged (the return targets name HalfCheetah-v5 and Walker2d-v5)." in lines
+    assert not any(line.startswith("Hopper-v5: best single") for line in lines)
+    assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in lines
+    assert any("the slowest 0.50x (Hopper-v5 mix)" in line for line in lines), lines
+    del table["Hopper-v5"]
     # against the true reward on the seeds the config has: a fourth true seed does not move a three-seed ratio
     from bench.learning.report import true_iqm
 
