@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,19 +12,10 @@ import pytest
 
 from bench.learning.posture import POSTURE_INDEX, learned_reward, main, replay
 from learner_client.agent.evaluation import SavedPolicy, evaluate_run
-from learner_client.messages import EncoderSpec, ModelMessage, save_model_message, snapshot_from
+from learner_client.messages import EncoderSpec, save_model_message, snapshot_from
 from learner_client.reward.joint import JointReward
-from learner_client.reward.model import MaskedMLP, RewardNetConfig
-from protocol import FeedbackType
 from tests.support import TEST_ENV
-from tests.support.learners import run_learner
-
-
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    run_dir = tmp_path_factory.mktemp("posture") / "run"
-    run_learner(run_dir, "--reward", "true", "--timesteps", "1024")
-    return run_dir
+from tests.support.rewards import hopper_models
 
 
 def test_the_replay_plays_the_evaluations_episodes(trained_run: Path) -> None:
@@ -47,19 +37,6 @@ def test_the_posture_columns_read_the_torso_pitch_and_the_forward_speed(trained_
     assert (angle_at, speed_at) == (1, 5) and played.observations.shape[1] == 11
 
 
-def models(standardised_from: float) -> ModelMessage:
-    """Two small reward models of Hopper's (11 + 3)-wide pairs, standardised as if their running mean
-    were ``standardised_from`` (high: every step below the clip)."""
-    config = RewardNetConfig(hidden=(16, 8), seed=3)
-    nets = [MaskedMLP(14, replace(config, seed=3 + i)) for i in range(2)]
-    return ModelMessage(
-        version=5, trained=(FeedbackType.COMPARISON, FeedbackType.DESCRIPTION), net_config=config, input_dim=14,
-        states=tuple({k: v.numpy().copy() for k, v in net.state_dict().items()} for net in nets),
-        encoder={"mean": np.zeros(14, np.float32), "std": np.ones(14, np.float32)},
-        stats_mean=np.full(2, standardised_from), stats_var=np.full(2, 0.01), stats_count=100.0, gates=(0.9, 0.4),
-    )  # fmt: skip
-
-
 @pytest.mark.parametrize("reward_clip", [False, True], ids=["unclipped", "clipped"])
 @pytest.mark.parametrize(("standardised_from", "below"), [(-100.0, 0.0), (100.0, 1.0)])
 def test_the_learned_reward_pays_each_step_as_training_did_and_counts_the_clip(
@@ -67,7 +44,7 @@ def test_the_learned_reward_pays_each_step_as_training_did_and_counts_the_clip(
 ) -> None:
     run_dir = tmp_path / "run"
     shutil.copytree(trained_run, run_dir)
-    message = models(standardised_from)
+    message = hopper_models(standardised_from)
     save_model_message(message, run_dir / "reward_models.npz")
     config = json.loads((run_dir / "config.json").read_text())
     config["reward_clip"] = reward_clip  # as the run was trained

@@ -5,36 +5,13 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from bench.learning.rollout_cost import main, rollout_cost
-from learner_client.messages import ModelMessage, save_model_message
-from learner_client.reward.model import MaskedMLP, RewardNetConfig
-from protocol import FeedbackType
-from tests.support.learners import run_learner
-
-
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    run_dir = tmp_path_factory.mktemp("rollout_cost") / "run"
-    run_learner(run_dir, "--reward", "true", "--timesteps", "1024")
-    return run_dir
-
-
-def two_models() -> ModelMessage:
-    """Two small reward models of Hopper's (11 + 3)-wide pairs."""
-    config = RewardNetConfig(hidden=(16, 8), seed=3)
-    nets = [MaskedMLP(14, replace(config, seed=3 + i)) for i in range(2)]
-    return ModelMessage(
-        version=2, trained=(FeedbackType.COMPARISON, FeedbackType.RATING), net_config=config, input_dim=14,
-        states=tuple({k: v.numpy().copy() for k, v in net.state_dict().items()} for net in nets),
-        encoder={"mean": np.zeros(14, np.float32), "std": np.ones(14, np.float32)},
-        stats_mean=np.zeros(2), stats_var=np.ones(2), stats_count=100.0, gates=(0.9, 0.5),
-    )  # fmt: skip
+from learner_client.messages import save_model_message
+from tests.support.rewards import hopper_models
 
 
 def test_a_true_reward_run_costs_its_policy_and_environments_only(trained_run: Path) -> None:
@@ -49,7 +26,7 @@ def test_a_true_reward_run_costs_its_policy_and_environments_only(trained_run: P
 def test_a_learned_run_also_pays_the_reward_s_scoring(trained_run: Path, tmp_path: Path) -> None:
     learned = tmp_path / "learned"
     shutil.copytree(trained_run, learned)
-    save_model_message(two_models(), learned / "reward_models.npz")
+    save_model_message(hopper_models(), learned / "reward_models.npz")
     cost = rollout_cost(learned, steps=400)
     assert 0 < cost.reward_s < cost.env_s
 

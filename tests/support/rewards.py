@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 
 import numpy as np
 import torch
 
+from learner_client.messages import ModelMessage
 from learner_client.reward.joint import JointReward, RewardSnapshot
 from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from learner_client.segments import RecordedSegment
@@ -93,3 +95,16 @@ def constant(values: Sequence[float], length: int = 5) -> list[RecordedSegment]:
         observations[:, 1] = i  # makes each segment distinct elsewhere too
         segments.append(recorded(observations, step=i))
     return segments
+
+
+def hopper_models(standardised_from: float = 0.0) -> ModelMessage:
+    """Two small random reward models (comparison, description) of Hopper's (11 + 3)-wide pairs, as a run saves
+    them, standardised as if their running mean were ``standardised_from`` (high: every step below the clip)."""
+    config = RewardNetConfig(hidden=(16, 8), seed=3)
+    nets = [MaskedMLP(14, replace(config, seed=3 + i)) for i in range(2)]
+    return ModelMessage(
+        version=5, trained=(FeedbackType.COMPARISON, FeedbackType.DESCRIPTION), net_config=config, input_dim=14,
+        states=tuple({k: v.numpy().copy() for k, v in net.state_dict().items()} for net in nets),
+        encoder={"mean": np.zeros(14, np.float32), "std": np.ones(14, np.float32)},
+        stats_mean=np.full(2, standardised_from), stats_var=np.full(2, 0.01), stats_count=100.0, gates=(0.9, 0.4),
+    )  # fmt: skip
