@@ -253,9 +253,9 @@ class LearnerConfig:
     answers say their missing steps were worth (``reward/level.py``); ``--reward-shift`` is paid until the answers
     identify it (and where no episode ends by termination, ``shift_after_termination``)."""
     shift_after_termination: bool = field(default=True, metadata=option(negate="--no-shift-after-termination"))
-    """With ``--learn-shift``: fit and pay the level only once an episode of the agent's has been seen to end by
-    termination (a fall). Where episodes only end at the time limit a constant bonus changes no policy
-    (diagnosis.md H9l)."""
+    """With ``--learn-shift``: fit the level only once an episode of the agent's has been seen to end by termination
+    (a fall), and pay ``--reward-shift`` until then. Where episodes only end at the time limit the level prices
+    nothing, and the fixed shift is what the default pays (diagnosis.md H9l)."""
     reward_clip: bool = field(default=False, metadata=option(negate="--no-reward-clip"))
     """Clip the shifted joint reward at 0, so that no step pays less than ending the episode. Off by default: every
     step scored below -shift std then pays the same 0, with nothing to climb out by, and on HalfCheetah-v5 the agent

@@ -60,9 +60,10 @@ class TrainerConfig:
     """The types whose items the gates are measured on (``validation_quality``'s ``on``; the learner's default);
     a run that asks none of them measures them on every type's items."""
     shift_after_termination: bool = True
-    """With a learnt shift, fit and pay it only once an episode has been seen to end by termination
-    (``RewardTrainer.terminations_seen``): where none ends so (HalfCheetah-v5) a constant on every step changes no
-    policy, and the level fitted from descriptions alone drifted 1.3-3.3 std between snapshots (diagnosis.md H9k)."""
+    """With a learnt shift, fit it only once an episode has been seen to end by termination
+    (``RewardTrainer.terminations_seen``; the fixed shift is paid meanwhile, ``JointReward.shift_for``): where none
+    ends so (HalfCheetah-v5) the level prices nothing, and fitted from descriptions alone it drifted 1.3-3.3 std
+    between snapshots (diagnosis.md H9k)."""
     seed: int = 0
 
 
