@@ -79,9 +79,10 @@ def check(run_dir: Path) -> LevelCheck:
     fit = fit_level(combined, {t: d.arrays() for t, d in datasets.items()})
     fit_cpu_s = time.process_time() - started
     last = segments[-TRUE_SEGMENTS:]
-    lengths = np.array([len(s.observations) for s in last], np.float64)
+    steps = np.array([len(s.observations) for s in last])
     scored = combined(np.concatenate([snapshot.encoder.raw(s.observations, s.actions) for s in last]))  # one call
-    sums = np.add.reduceat(scored, np.cumsum(lengths, dtype=np.int64) - lengths.astype(np.int64))
+    sums = np.add.reduceat(scored, np.cumsum(steps) - steps)  # per segment, from where each starts
+    lengths = steps.astype(np.float64)
     returns = np.array([s.true_return for s in last])
     true_level = None
     if len(set(lengths.tolist())) > 1:

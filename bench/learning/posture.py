@@ -90,13 +90,17 @@ class LearnedReward:
         self.threshold = -(shift or REWARD_SHIFT)
         self.clipped = bool(shift) and clip
 
-    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> Scored:
+    def publish(self, observation_shape: tuple[int, ...], action_width: int) -> None:
+        """Score with the run's models from now on (once; the encoder needs the action's width)."""
         from learner_client.messages import EncoderSpec, publish_message
+
+        if self.joint.snapshot is None:
+            publish_message(self.joint, self.message, EncoderSpec(observation_shape, action_width, None))
+
+    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> Scored:
         from learner_client.reward.joint import combine
 
-        if self.joint.snapshot is None:  # built here: the encoder needs the action's width
-            spec = EncoderSpec(observations.shape[1:], actions.reshape(len(actions), -1).shape[1], None)
-            publish_message(self.joint, self.message, spec)
+        self.publish(observations.shape[1:], actions.reshape(len(actions), -1).shape[1])
         z, variance, weights = self.joint.scored(observations, actions, update=False)
         combined = combine(z, variance, self.joint.combination, weights)
         return self.joint.shifted(combined), combined < self.threshold

@@ -28,6 +28,7 @@ class RolloutCost:
 
     steps: int
     policy_s: float
+    """The policy's actions, its observation normalisation included."""
     env_s: float
     """Stepping the environments: simulator, recording, and (learned runs) the reward's scoring."""
     reward_s: float
@@ -46,49 +47,42 @@ def rollout_cost(run_dir: Path, steps: int, seed: int = 7) -> RolloutCost:
         FileNotFoundError: ``run_dir`` holds no ``agent.zip`` or ``config.json``.
     """
     import torch
-    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import VecEnv
 
     from bench.learning.posture import learned_reward
-    from experts.loading import load_vec_normalize
     from learner_client.agent.envs import LearnedRewardVecEnv
-    from learner_client.agent.run import ALGORITHMS, make_vec_env
+    from learner_client.agent.evaluation import SavedPolicy
+    from learner_client.agent.run import make_vec_env
     from learner_client.config import LearnerConfig
-    from learner_client.messages import EncoderSpec, publish_message
     from learner_client.segments import RecordedSegment
 
-    for path in (run_dir / "agent.zip", run_dir / "config.json"):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path} does not exist: is {run_dir} a learner run?")
     torch.set_num_threads(1)
+    with SavedPolicy(run_dir) as policy:  # its checks, model and observation normalisation (not its simulator)
+        model, normalise = policy.model, policy.normalise
     saved = json.loads((run_dir / "config.json").read_text())
-    config = LearnerConfig(env_id=saved["env_id"], n_envs=saved["n_envs"], segment_length=saved["segment_length"],
-                           seed=seed)  # fmt: skip
+    config = LearnerConfig(env_id=saved["env_id"], n_envs=saved["n_envs"],
+                           segment_length=saved["segment_length"], seed=seed)  # fmt: skip
     segments: list[RecordedSegment] = []
-    inner: VecEnv = make_vec_env(config, segments.append)
+    env: VecEnv = make_vec_env(config, segments.append)
     reward_env: LearnedRewardVecEnv | None = None
     if (run_dir / "reward_models.npz").is_file():
         learned = learned_reward(run_dir)
-        shape = inner.observation_space.shape or ()
-        spec = EncoderSpec(tuple(shape), int(np.prod(inner.action_space.shape or (1,))), None)
-        publish_message(learned.joint, learned.message, spec)
-        inner = reward_env = LearnedRewardVecEnv(inner, learned.joint)
-    env = VecNormalize(inner, norm_obs=True, norm_reward=False, training=False)
-    load_vec_normalize(env, run_dir / "normalization.npz")
-    model = ALGORITHMS[saved["algorithm"]].load(run_dir / "agent.zip", device="cpu")
+        learned.publish(tuple(env.observation_space.shape or ()), int(np.prod(env.action_space.shape or (1,))))
+        env = reward_env = LearnedRewardVecEnv(env, learned.joint)
     observations = env.reset()
     policy_s = env_s = 0.0
     episodes = 0
-    for _ in range(-(-steps // config.n_envs)):
+    rounds = -(-steps // config.n_envs)  # whole steps of every environment
+    for _ in range(rounds):
         started = time.process_time()
-        actions, _ = model.predict(observations, deterministic=False)
+        actions, _ = model.predict(normalise(observations), deterministic=False)
         acted = time.process_time()
         observations, _, dones, _ = env.step(actions)
         policy_s, env_s = policy_s + acted - started, env_s + time.process_time() - acted
         episodes += int(np.count_nonzero(dones))
     env.close()
-    played = -(-steps // config.n_envs) * config.n_envs
     reward_s = 0.0 if reward_env is None else reward_env.reward_seconds
-    return RolloutCost(played, policy_s, env_s, reward_s, episodes, len(segments))
+    return RolloutCost(rounds * config.n_envs, policy_s, env_s, reward_s, episodes, len(segments))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

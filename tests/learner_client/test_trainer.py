@@ -3,7 +3,7 @@ with its own optimiser, keeps the best validation weights, and survives malforme
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -89,13 +89,17 @@ def answered_ratings(segments: list[Segment], prefix: str) -> list[tuple[Query, 
     return answered
 
 
-def answered_comparisons(segments: list[Segment], prefix: str) -> list[tuple[Query, Reply]]:
+def answered_comparisons(
+    segments: list[Segment], prefix: str, prefer: Callable[[Segment, Segment], Preference] | None = None
+) -> list[tuple[Query, Reply]]:
+    """Consecutive segments paired, 8 pairs a query, answered by ``prefer`` (``preference_of`` by default)."""
+    prefer = preference_of if prefer is None else prefer
     pairs = list(zip(segments[0::2], segments[1::2], strict=True))
     answered: list[tuple[Query, Reply]] = []
     for i in range(0, len(pairs), 8):
         chunk = tuple(pairs[i : i + 8])
         query_id = f"{prefix}-{i}"
-        preferences = tuple(preference_of(a, b) for a, b in chunk)
+        preferences = tuple(prefer(a, b) for a, b in chunk)
         answered.append((ComparisonQuery(query_id, ENV, chunk), ComparisonReply(query_id, "a1", preferences)))
     return answered
 
@@ -302,18 +306,19 @@ def alive_preference(first: Segment, second: Segment) -> Preference:
     return Preference.FIRST if values[0] > values[1] else Preference.SECOND
 
 
+def comparisons_cut_short() -> list[tuple[Query, Reply]]:
+    """240 pairs, half of their segments cut short, each step alive paying ``ALIVE`` (``alive_preference``)."""
+    return answered_comparisons(cut_short(synthetic_segments(480, seed=21), seed=22), "c", alive_preference)
+
+
 def test_a_learnt_shift_prices_a_step_alive_as_the_answers_about_segments_cut_short_do() -> None:
     """Comparisons that prefer the longer of two segments (each step alive pays ``ALIVE``) teach the level:
     published with the snapshot, it is the intercept of the true reward regressed on the joint reward."""
     joint = JointReward(shift=0.0, learn_shift=True, clip=False)
     trainer = make_trainer((FeedbackType.COMPARISON,), joint, round_seconds=2.0)
     trainer.terminations_seen = True
-    segments = cut_short(synthetic_segments(480, seed=21), seed=22)
-    pairs = list(zip(segments[0::2], segments[1::2], strict=True))
-    for i in range(0, len(pairs), 8):
-        chunk = tuple(pairs[i : i + 8])
-        preferences = tuple(alive_preference(a, b) for a, b in chunk)
-        trainer.add(ComparisonQuery(f"c-{i}", ENV, chunk), ComparisonReply(f"c-{i}", "a1", preferences))
+    for query, reply in comparisons_cut_short():
+        trainer.add(query, reply)
     assert joint.current_shift == 0.0  # nothing learnt yet: no shift assumed
     for _ in range(4):
         trainer.train_round()
@@ -342,12 +347,7 @@ def test_a_learnt_shift_waits_for_an_episode_ended_by_termination() -> None:
     """Where no episode has been seen to end by termination, a constant on every step changes no policy: nothing is
     fitted and the fixed shift is paid, until the feedback process reports a fall; ``shift_after_termination`` off
     fits at once."""
-    segments = cut_short(synthetic_segments(480, seed=21), seed=22)
-    chunks = [tuple(zip(segments[i : i + 16 : 2], segments[i + 1 : i + 16 : 2], strict=True))
-              for i in range(0, len(segments), 16)]  # fmt: skip
-    pairs = [(ComparisonQuery(f"c-{i}", ENV, chunk),
-              ComparisonReply(f"c-{i}", "a1", tuple(alive_preference(*p) for p in chunk)))
-             for i, chunk in enumerate(chunks)]  # fmt: skip
+    pairs = comparisons_cut_short()
     waiting, at_once = JointReward(learn_shift=True, clip=False), JointReward(shift=0.0, learn_shift=True, clip=False)
     trainers = (make_trainer((FeedbackType.COMPARISON,), waiting, round_seconds=1.0),
                 make_trainer((FeedbackType.COMPARISON,), at_once, round_seconds=1.0,
