@@ -34,7 +34,7 @@ Scored = tuple[np.ndarray, np.ndarray]
 def replay(
     run_dir: Path, episodes: int, deterministic: bool, learned: Callable[[np.ndarray, np.ndarray], Scored] | None = None
 ) -> list[dict[str, float]]:
-    """Per episode: true return, share of steps flipped, mean and largest |torso angle|, mean forward
+    """Per episode: true return, steps, share of steps flipped, mean and largest |torso angle|, mean forward
     speed over each half; with ``learned``, the mean learned reward of each half and the share of
     steps below the clip.
 
@@ -55,7 +55,8 @@ def replay(
             played = policy.play(episode, deterministic)
             angles, speeds = np.abs(played.observations[:, angle_at]), played.observations[:, speed_at]
             half = len(speeds) // 2
-            row = {"return": played.true_return, "flipped": float(np.mean(angles > FLIPPED_RAD)),
+            row = {"return": played.true_return, "steps": float(played.length),
+                   "flipped": float(np.mean(angles > FLIPPED_RAD)),
                    "angle_mean": float(angles.mean()), "angle_max": float(angles.max()),
                    "speed_first_half": float(speeds[:half].mean()),
                    "speed_second_half": float(speeds[half:].mean())}  # fmt: skip
@@ -134,9 +135,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     learned = learned_reward(args.run_dir) if args.reward else None
     for i, row in enumerate(replay(args.run_dir, args.episodes, not args.stochastic, learned)):
-        line = (f"episode {i}: return {row['return']:7.0f}, flipped {row['flipped']:.2f}, |torso angle| mean "
-                f"{row['angle_mean']:.2f} max {row['angle_max']:.2f}, forward speed {row['speed_first_half']:+.1f} "
-                f"then {row['speed_second_half']:+.1f}")  # fmt: skip
+        line = (f"episode {i}: return {row['return']:7.0f} in {row['steps']:.0f} steps, flipped {row['flipped']:.2f}, "
+                f"|torso angle| mean {row['angle_mean']:.2f} max {row['angle_max']:.2f}, forward speed "
+                f"{row['speed_first_half']:+.1f} then {row['speed_second_half']:+.1f}")  # fmt: skip
         if learned is not None:
             line += (f", learned reward {row['learned_first_half']:+.2f} then {row['learned_second_half']:+.2f}"
                      f" ({row['below_clip']:.1%} of steps below {learned.threshold:g} std"

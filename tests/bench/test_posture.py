@@ -22,6 +22,7 @@ def test_the_replay_plays_the_evaluations_episodes(trained_run: Path) -> None:
     evaluation = evaluate_run(trained_run, episodes=2)
     rows = replay(trained_run, episodes=2, deterministic=True)
     assert [row["return"] for row in rows] == pytest.approx(list(evaluation.returns))
+    assert [row["steps"] for row in rows] == list(evaluation.lengths)
     for row in rows:
         assert 0.0 <= row["flipped"] <= 1.0 and 0.0 <= row["angle_mean"] <= row["angle_max"]
         assert np.isfinite([row["speed_first_half"], row["speed_second_half"]]).all()
