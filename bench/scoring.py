@@ -5,7 +5,8 @@ The learner scores every env step with the stacked reward models of every traine
 numpy ``predict_few`` on the same rows, each through the mask-sliced weights (today's) and through
 every unit with the masks multiplied in (as before, ``forward`` and ``_every_unit_numpy``),
 alternating in rounds so that all see the same machine, and the whole per-step ``JointReward``
-call as the agent makes it. Six types, four masks, 3 x 128 (the defaults), HalfCheetah's 17 + 6
+call as the agent makes it (its means over masks and rows as sums over counts, today's, and through
+``ndarray.mean``, before). Six types, four masks, 3 x 128 (the defaults), HalfCheetah's 17 + 6
 features.
 
 Run:  python -m bench.scoring   (writes bench/results/scoring.md)
@@ -108,17 +109,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     joint.publish(snapshot, rng.standard_normal((256, obs_dim)), rng.standard_normal((256, act_dim)))
     step_obs, step_act = rng.standard_normal((4, obs_dim)), rng.standard_normal((4, act_dim))  # the recipes' 4 envs
 
-    def joint_step(few_rows: int) -> Callable[[], object]:
+    def joint_step(few_rows: int, mean_over: Callable[[np.ndarray, int], np.ndarray]) -> Callable[[], object]:
         def call() -> object:
             joint_module.FEW_ROWS = few_rows  # 0: every batch through torch, as before numpy's path
+            joint_module.mean_over = mean_over  # ndarray.mean: as before the sums over counts
             try:
                 return joint(step_obs, step_act)
             finally:
-                joint_module.FEW_ROWS = default_few_rows
+                joint_module.FEW_ROWS, joint_module.mean_over = default_few_rows, default_mean_over
 
         return call
 
-    default_few_rows = joint_module.FEW_ROWS
+    def ndarray_mean(values: np.ndarray, axis: int) -> np.ndarray:
+        return values.mean(axis=axis)
+
+    default_few_rows, default_mean_over = joint_module.FEW_ROWS, joint_module.mean_over
+
+    def scored_with(mean_over: Callable[[np.ndarray, int], np.ndarray]) -> np.ndarray:
+        joint_module.mean_over = mean_over
+        try:
+            return joint(step_obs, step_act, update=False)
+        finally:
+            joint_module.mean_over = default_mean_over
+
+    np.testing.assert_array_equal(scored_with(ndarray_mean), scored_with(default_mean_over))  # bit for bit
 
     times: dict[str, list[float]] = {}
     for _ in range(args.rounds):
@@ -127,8 +141,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             times.setdefault(f"torch_all/{b}", []).append(per_call_ms(torch_every_unit(x), args.seconds))
             times.setdefault(f"numpy/{b}", []).append(per_call_ms(numpy_predict(x), args.seconds))
             times.setdefault(f"numpy_all/{b}", []).append(per_call_ms(numpy_every_unit(x), args.seconds))
-        times.setdefault("joint/torch", []).append(per_call_ms(joint_step(0), args.seconds))
-        times.setdefault("joint/numpy", []).append(per_call_ms(joint_step(default_few_rows), args.seconds))
+        times.setdefault("joint/torch", []).append(per_call_ms(joint_step(0, ndarray_mean), args.seconds))
+        times.setdefault("joint/mean", []).append(per_call_ms(joint_step(default_few_rows, ndarray_mean), args.seconds))
+        times.setdefault("joint/numpy", []).append(per_call_ms(joint_step(default_few_rows, default_mean_over),
+                                                               args.seconds))  # fmt: skip
     median = {k: statistics.median(v) for k, v in times.items()}
     lines = [
         "# Per-step reward scoring: torch against numpy",
@@ -149,8 +165,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
         "",
         "The whole per-step `JointReward` call of the agent (4 envs, inverse-variance, gated): "
-        f"{median['joint/torch']:.3f} ms through torch, {median['joint/numpy']:.3f} ms now "
-        f"({median['joint/numpy'] / median['joint/torch']:.2f}x).",
+        f"{median['joint/torch']:.3f} ms through torch, {median['joint/mean']:.3f} ms through numpy with "
+        f"`ndarray.mean`, {median['joint/numpy']:.3f} ms now, numpy with sums over counts (`mean_over`; "
+        f"{median['joint/numpy'] / median['joint/torch']:.2f}x torch's, "
+        f"{median['joint/numpy'] / median['joint/mean']:.2f}x `ndarray.mean`'s).",
         *(["", args.note] if args.note else []),
         "",
     ]

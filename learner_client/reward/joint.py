@@ -188,16 +188,18 @@ class JointReward:
             empty = np.zeros((0, len(observations)))
             return empty, empty, None, snapshot
         rewards = snapshot.predict(observations, actions)  # (T, M, B)
+        mean = mean_over(rewards, axis=1)
         if update:
-            fold(stats, rewards.mean(axis=1).T)
-        return (*self._standardise(snapshot, stats, rewards), snapshot)
+            fold(stats, mean.T)
+        return (*self._standardise(snapshot, stats, rewards, mean), snapshot)
 
     def _standardise(
-        self, snapshot: RewardSnapshot, stats: RunningMeanStd, rewards: np.ndarray
+        self, snapshot: RewardSnapshot, stats: RunningMeanStd, rewards: np.ndarray, mean: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """``(T, M, B)`` predictions -> standardised means, variances and type weights."""
-        mean = rewards.mean(axis=1)
-        variance = np.square(rewards - mean[:, None]).mean(axis=1)  # np.var's own checks cost 4x on a step
+        """``(T, M, B)`` predictions (and their mean over masks, if known) -> standardised means, variances
+        and type weights."""
+        mean = mean_over(rewards, axis=1) if mean is None else mean
+        variance = mean_over(np.square(rewards - mean[:, None]), axis=1)  # np.var's own checks cost 4x on a step
         scale = np.sqrt(stats.var + 1e-8)[:, None]
         gates = self.gates_of(snapshot)
         weights = None if gates is None else gates**self.gate_power
@@ -270,8 +272,15 @@ def reference_stats(
 def fold(stats: RunningMeanStd, batch: np.ndarray) -> None:
     """``stats.update(batch)`` (``(B, T)``) with the batch's moments computed directly (the same
     values; SB3's ``np.var`` call was a fifth of a step's scoring time)."""
-    mean = batch.mean(axis=0)
-    stats.update_from_moments(mean, np.square(batch - mean).mean(axis=0), len(batch))
+    mean = mean_over(batch, axis=0)
+    stats.update_from_moments(mean, mean_over(np.square(batch - mean), axis=0), len(batch))
+
+
+def mean_over(values: np.ndarray, axis: int) -> np.ndarray:
+    """``values.mean(axis)`` as a sum over the count: ``ndarray.mean``'s own bookkeeping doubles the cost of
+    a small mean (10 against 5 us), five of them a step: the agent's per-step scoring takes 0.90x the time
+    (``bench/results/scoring.md``)."""
+    return np.add.reduce(values, axis=axis) / values.shape[axis]
 
 
 def combine(

@@ -16,6 +16,7 @@ from learner_client.reward.joint import (
     JointReward,
     RewardSnapshot,
     combine,
+    mean_over,
 )
 from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
 from protocol import FeedbackType
@@ -109,6 +110,15 @@ def test_scoring_folds_the_batch_into_the_running_statistics() -> None:
     # the batch is standardised with the statistics that already include it
     expected = (snapshot.predict(*batch).mean(axis=1) - mean[:, None]) / np.sqrt(var + 1e-8)[:, None]
     assert np.allclose(z, expected, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_mean_over_is_ndarray_mean_on_every_axis(dtype: type) -> None:
+    values = np.random.default_rng(0).standard_normal((6, 4, 5)).astype(dtype) * 3 + 1
+    for axis in range(values.ndim):
+        means = mean_over(values, axis)
+        assert means.dtype == values.dtype
+        np.testing.assert_allclose(means, values.mean(axis=axis), rtol=1e-6)
 
 
 def test_update_false_does_not_move_the_statistics() -> None:
