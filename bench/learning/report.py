@@ -253,8 +253,10 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
         lines += ["", "## Without the survival shift", "",
                   "Each `+shift0` config beside the same config with the learner's default shift (a constant added "
                   "to the standardised learned reward, which keeps being alive worth something where episodes end "
-                  "on a fall): what the learned reward does on its own.", ""]  # fmt: skip
-        lines += [f"- {line}" for line in unshifted]
+                  "on a fall): what the learned reward does on its own. IQM [95 % CI] (seeds, / the true reward's "
+                  "IQM); the last column, the IQM without the shift over the IQM with it.", "",
+                  "| environment | config | with the shift | without it | without / with |", "|---|---|---|---|---|",
+                  *unshifted]  # fmt: skip
     lines += ["", "## Targets", "", *(f"- {line}" for line in targets(table))]
     lines += ["", "Why a target is missed, from measurements (items and gates per type over training, the "
               "chooser's picks, CPU per process): `bench/results/learning/diagnosis.md`."]  # fmt: skip
@@ -262,24 +264,29 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
 
 
 def without_shift(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
-    """Per environment, each ``<config>+shift0`` against ``<config>`` (where recorded), both also as a
-    ratio to the true reward's IQM."""
+    """Table rows, per environment, of each ``<config>+shift0`` beside ``<config>`` (where recorded): each
+    IQM with its CI, seeds and ratio to the true reward's IQM, and the IQM without the shift over the IQM with
+    it."""
     lines = []
     for env, configs in table.items():
         true = configs.get("true")
-        for config, row in configs.items():
+        for config, row in sorted(configs.items()):
             base = config.removesuffix("+shift0")
             if base == config:
                 continue
-            shifted = _with_ratio(configs[base], true) if base in configs else "not recorded"
-            lines.append(f"{env} {base}: without the shift {_with_ratio(row, true)}, with it {shifted}.")
+            shifted = configs.get(base)
+            kept = "-" if shifted is None or shifted["iqm"] <= 0 else f"{row['iqm'] / shifted['iqm']:.2f}"
+            with_it = "not recorded" if shifted is None else _with_ratio(shifted, true)
+            lines.append(f"| {env} | {base} | {with_it} | {_with_ratio(row, true)} | {kept} |")
     return lines
 
 
 def _with_ratio(row: dict[str, Any], true: dict[str, Any] | None) -> str:
     ratio = "" if (x := _ratio(row, true)) is None else f", {x:.2f}x true"
     seeds = len(row["seeds"])
-    return f"{row['iqm']:.0f} ({seeds} seed{'s' if seeds != 1 else ''}{ratio})"
+    low, high = row["ci"]
+    ci = f" [{low:.0f}, {high:.0f}]" if seeds > 1 else ""
+    return f"{row['iqm']:.0f}{ci} ({seeds} seed{'s' if seeds != 1 else ''}{ratio})"
 
 
 def _cpu_text(cpu: dict[str, float]) -> str:
