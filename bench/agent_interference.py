@@ -47,7 +47,7 @@ def run_mode(mode: str) -> float:
     from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
     from learner_client.agent.envs import LearnedRewardVecEnv
-    from learner_client.agent.run import _algorithm_kwargs, make_vec_env
+    from learner_client.agent.run import algorithm_kwargs, make_vec_env
     from learner_client.config import LearnerConfig
     from learner_client.reward.joint import JointReward, RewardSnapshot
     from learner_client.reward.model import FeatureEncoder, MaskedMLP, RewardNetConfig, TypedRewardNet
@@ -63,8 +63,8 @@ def run_mode(mode: str) -> float:
         joint.publish(RewardSnapshot(1, TypedRewardNet(models).eval(), encoder, tuple(FeedbackType)),
                       np.zeros((0, 11)), np.zeros((0, 3)))  # fmt: skip
         venv = LearnedRewardVecEnv(venv, joint)
-    kwargs = _algorithm_kwargs(config)
-    model = PPO("MlpPolicy", VecNormalize(venv, gamma=kwargs["gamma"]), seed=0, device="cpu", **kwargs)
+    kwargs = algorithm_kwargs(config)
+    model = PPO("MlpPolicy", VecNormalize(venv, gamma=kwargs.get("gamma", 0.99)), seed=0, device="cpu", **kwargs)
     stop = threading.Event()
     other: subprocess.Popen[bytes] | None = None
     if mode == "thread":

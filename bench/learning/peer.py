@@ -7,8 +7,9 @@ pins and the peer trains on the same v5 environments as every other cell:
     pip install --no-deps --target runs/imitation imitation==1.0.1
     PYTHONPATH=runs/imitation python -m bench.learning.peer --env HalfCheetah-v5 --run-dir runs/peer
 
-(The grid's ``peer`` config does this itself.) Settings, as the issue asks: the environment's PPO
-expert recipe (the learner's, with the same observation and reward normalisation), the same
+(The grid's ``peer`` config does this itself.) Settings, as the issue asks: the learner's PPO on the
+environment (``algorithm_kwargs``: the expert recipe's where it trains PPO, SB3's defaults on Hopper-v5,
+whose recipe is SAC; the learner's four envs and its observation and reward normalisation), the same
 steps, the same number of comparisons as the learner's budget, fragments of 50 steps, imitation's
 synthetic gatherer on the true reward (its defaults: Bradley-Terry choices on undiscounted returns
 at temperature 1, so near-ties are coin flips and no pair is "equal"), episodes of any length
@@ -98,20 +99,21 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from experts.recipes import load_recipes
+    from learner_client.agent.run import algorithm_kwargs
+    from learner_client.config import LearnerConfig
 
     torch.set_num_threads(1)
-    recipe = load_recipes()[env_id]
-    if recipe.algorithm != "ppo":
-        raise ValueError(f"the peer trains PPO; {env_id}'s recipe is {recipe.algorithm}")
+    # the learner's PPO on env_id: its envs, and the expert recipe's settings or SB3's defaults as it takes them
+    learner = LearnerConfig(env_id=env_id, algorithm="ppo")
+    kwargs = algorithm_kwargs(learner)
+    gamma = kwargs.get("gamma", 0.99)
     rng = np.random.default_rng(seed)
-    venv = make_vec_env(env_id, rng=rng, n_envs=recipe.n_envs)
+    venv = make_vec_env(env_id, rng=rng, n_envs=learner.n_envs)
     reward_net = BasicRewardNet(venv.observation_space, venv.action_space, normalize_input_layer=RunningNorm)
-    agent = PPO("MlpPolicy", venv, seed=seed, device="cpu", gamma=recipe.gamma,
-                policy_kwargs=recipe.sb3_policy_kwargs(), **recipe.algorithm_kwargs)  # fmt: skip
+    agent = PPO("MlpPolicy", venv, seed=seed, device="cpu", **kwargs)
     trainer = pc.AgentTrainer(agent, reward_net, venv, rng=rng, exploration_frac=0.0)
     # as the learner: the policy sees normalised observations and rewards, the reward net raw ones
-    normalised = VecNormalize(trainer.venv, norm_obs=True, norm_reward=True, gamma=recipe.gamma)
+    normalised = VecNormalize(trainer.venv, norm_obs=True, norm_reward=True, gamma=gamma)
     progress = TrueReturnLog(normalised, run_dir / "logs" / "progress.csv", clock=lambda: int(agent.num_timesteps))
     agent.set_env(progress)
     algorithm = pc.PreferenceComparisons(

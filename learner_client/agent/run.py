@@ -147,7 +147,9 @@ def make_vec_env(config: LearnerConfig, sink: Callable[[RecordedSegment], None])
     return DummyVecEnv([lambda i=i: make(i) for i in range(config.n_envs)])  # type: ignore[misc]
 
 
-def _algorithm_kwargs(config: LearnerConfig) -> dict[str, Any]:
+def algorithm_kwargs(config: LearnerConfig) -> dict[str, Any]:
+    """The algorithm's settings for ``config``'s run: its env's expert recipe where the recipe trains the same
+    algorithm (PPO on HalfCheetah-v5 and Walker2d-v5), else SB3's defaults (PPO on Hopper-v5, whose recipe is SAC)."""
     recipe = load_recipes().get(config.env_id)
     if config.algorithm == "ppo" and recipe is not None and recipe.algorithm == "ppo":
         return {"gamma": recipe.gamma, "policy_kwargs": recipe.sb3_policy_kwargs(), **recipe.algorithm_kwargs}
@@ -201,7 +203,7 @@ def run_learner(config: LearnerConfig, stop: StopRequest | None = None) -> RunSu
     spec = _encoder_spec(base_env)
     reward_env = LearnedRewardVecEnv(base_env, joint_reward) if learned else None
     inner: VecEnv = reward_env if reward_env is not None else base_env
-    kwargs = _algorithm_kwargs(config)
+    kwargs = algorithm_kwargs(config)
     env: VecEnv = (
         VecNormalize(inner, norm_obs=True, norm_reward=True, gamma=kwargs.get("gamma", 0.99))
         if config.algorithm == "ppo"

@@ -138,3 +138,14 @@ def test_the_summary_says_items_asked_against_training_items_per_type() -> None:
         in text
     )
     assert "a description one per cluster its segment touches" in text and "1 queries unanswered" in text
+
+
+def test_ppo_takes_the_expert_recipe_where_it_trains_ppo_and_sb3_defaults_elsewhere() -> None:
+    from experts.recipes import load_recipes
+    from learner_client.agent.run import algorithm_kwargs
+
+    cheetah = load_recipes()["HalfCheetah-v5"]
+    kwargs = algorithm_kwargs(LearnerConfig(env_id="HalfCheetah-v5"))
+    assert kwargs["gamma"] == cheetah.gamma == 0.98 and kwargs["n_steps"] == cheetah.algorithm_kwargs["n_steps"]
+    assert algorithm_kwargs(LearnerConfig(env_id="Hopper-v5")) == {}  # its recipe is SAC: SB3's PPO defaults
+    assert algorithm_kwargs(LearnerConfig(env_id="HalfCheetah-v5", algorithm="sac")) == {}
