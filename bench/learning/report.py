@@ -254,7 +254,7 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
                   "Each `+shift0` config beside the same config with the learner's default shift (a constant added "
                   "to the standardised learned reward, which keeps being alive worth something where episodes end "
                   "on a fall): what the learned reward does on its own. IQM [95 % CI] (seeds, / the true reward's "
-                  "IQM); the last column, the IQM without the shift over the IQM with it.", "",
+                  "IQM); the last column, the IQM without the shift over the IQM with it on the same seeds.", "",
                   "| environment | config | with the shift | without it | without / with |", "|---|---|---|---|---|",
                   *unshifted]  # fmt: skip
     lines += ["", "## Targets", "", *(f"- {line}" for line in targets(table))]
@@ -266,7 +266,7 @@ def markdown(table: dict[str, dict[str, dict[str, Any]]], results: Path) -> str:
 def without_shift(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
     """Table rows, per environment, of each ``<config>+shift0`` beside ``<config>`` (where recorded): each
     IQM with its CI, seeds and ratio to the true reward's IQM, and the IQM without the shift over the IQM with
-    it."""
+    it on the same seeds."""
     lines = []
     for env, configs in table.items():
         true = configs.get("true")
@@ -275,7 +275,8 @@ def without_shift(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
             if base == config:
                 continue
             shifted = configs.get(base)
-            kept = "-" if shifted is None or shifted["iqm"] <= 0 else f"{row['iqm'] / shifted['iqm']:.2f}"
+            same_seeds = None if shifted is None else true_iqm(shifted, row)  # with the shift, on this row's seeds
+            kept = "-" if same_seeds is None or same_seeds <= 0 else f"{row['iqm'] / same_seeds:.2f}"
             with_it = "not recorded" if shifted is None else _with_ratio(shifted, true)
             lines.append(f"| {env} | {base} | {with_it} | {_with_ratio(row, true)} | {kept} |")
     return lines

@@ -296,13 +296,14 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     # without the survival shift, beside the same config with it
     table["Walker2d-v5"] = {
         "true": row(1000, 3),
-        "mix": row(900, 3, (800, 1000)),
+        "mix": {**row(900, 3, (800, 1000)), "by_seed": [(0, 800.0), (1, 900.0), (2, 1000.0)]},
         "mix+shift0": row(450, 2, (300, 600)),
         "comparison+shift0": row(5, 1),
     }
+    # without over with on the seeds both have: 450 against seeds 0-1's 850, not all three's 900
     assert without_shift(table) == [  # type: ignore[arg-type]
         "| Walker2d-v5 | comparison | not recorded | 5 (1 seed, 0.01x true) | - |",
-        "| Walker2d-v5 | mix | 900 [800, 1000] (3 seeds, 0.90x true) | 450 [300, 600] (2 seeds, 0.45x true) | 0.50 |",
+        "| Walker2d-v5 | mix | 900 [800, 1000] (3 seeds, 0.90x true) | 450 [300, 600] (2 seeds, 0.45x true) | 0.53 |",
     ]
     del table["Walker2d-v5"]
     # an environment the return targets do not name is reported beside them; its speed counts with every cell's
