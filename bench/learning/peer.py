@@ -10,7 +10,8 @@ pins and the peer trains on the same v5 environments as every other cell:
 (The grid's ``peer`` config does this itself.) Settings, as the issue asks: the learner's PPO on the
 environment (``algorithm_kwargs``: the expert recipe's where it trains PPO, SB3's defaults on Hopper-v5,
 whose recipe is SAC; the learner's four envs and its observation and reward normalisation), the same
-steps, the same number of comparisons as the learner's budget, fragments of 50 steps, imitation's
+steps (to whole rollouts, ``iteration_plan``; the HalfCheetah-v5 and Walker2d-v5 peers of ``cells.jsonl`` ran
+before it, 526,848), the same number of comparisons as the learner's budget, fragments of 50 steps, imitation's
 synthetic gatherer on the true reward (its defaults: Bradley-Terry choices on undiscounted returns
 at temperature 1, so near-ties are coin flips and no pair is "equal"), episodes of any length
 (``allow_variable_horizon``: Walker2d-v5 ends on a fall), its defaults elsewhere
@@ -39,6 +40,8 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 LOG_EVERY = 2048
+ITERATION_STEPS = 25_000
+"""About how many agent steps each of imitation's iterations trains (20 at the grid's 500k)."""
 """Env steps between rows of the peer's ``progress.csv`` (the learner's default ``--log-interval``)."""
 
 
@@ -90,6 +93,20 @@ class TrueReturnLog(VecEnvWrapper):
             csv.writer(f).writerow((steps, mean))
 
 
+def iteration_plan(timesteps: int, rollout: int) -> tuple[int, int]:
+    """imitation's ``num_iterations`` and ``total_timesteps`` for an agent of about ``timesteps`` steps.
+
+    imitation trains the agent ``num_iterations + 1`` times (its initial comparisons get a round of their
+    own), each for ``total_timesteps // num_iterations`` steps, and SB3 rounds each up to whole rollouts of
+    ``rollout`` steps. Asked for 500k in 20 iterations, the agent took 526,848 steps on HalfCheetah-v5
+    (rollouts of 512) and 688,128 on Hopper-v5 (SB3's 2,048 x 4). Here every round is whole rollouts and the
+    rounds together come as near ``timesteps`` as whole rollouts allow: 21 x 24,576 = 516,096 on Hopper-v5.
+    """
+    iterations = max(1, timesteps // ITERATION_STEPS)
+    rollouts = max(1, round(timesteps / (iterations + 1) / rollout))
+    return iterations, iterations * rollouts * rollout
+
+
 def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir: Path) -> dict[str, object]:
     import torch
     from imitation.algorithms import preference_comparisons as pc
@@ -116,10 +133,11 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
     normalised = VecNormalize(trainer.venv, norm_obs=True, norm_reward=True, gamma=gamma)
     progress = TrueReturnLog(normalised, run_dir / "logs" / "progress.csv", clock=lambda: int(agent.num_timesteps))
     agent.set_env(progress)
+    iterations, total_timesteps = iteration_plan(timesteps, agent.n_steps * venv.num_envs)
     algorithm = pc.PreferenceComparisons(
         trainer,
         reward_net,
-        num_iterations=max(1, timesteps // 25_000),
+        num_iterations=iterations,
         fragmenter=pc.RandomFragmenter(rng=rng),
         preference_gatherer=pc.SyntheticGatherer(rng=rng),
         reward_trainer=pc.BasicRewardTrainer(pc.PreferenceModel(reward_net), pc.CrossEntropyRewardLoss(), rng=rng),
@@ -130,7 +148,7 @@ def train_peer(env_id: str, seed: int, timesteps: int, comparisons: int, run_dir
         allow_variable_horizon=True,
     )
     started = time.perf_counter()
-    algorithm.train(total_timesteps=timesteps, total_comparisons=comparisons)
+    algorithm.train(total_timesteps=total_timesteps, total_comparisons=comparisons)
     wall_s = time.perf_counter() - started
     progress.flush()
     agent.save(run_dir / "agent.zip")

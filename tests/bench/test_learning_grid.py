@@ -205,7 +205,12 @@ def test_the_peer_is_a_cell_like_the_others(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
     (record,) = [json.loads(line) for line in (tmp_path / "cells.jsonl").read_text().splitlines()]
     assert record["config"] == "peer" and record["feedback"] == {"comparison": 12}
-    assert record["timesteps"] >= 2048 and len(record["eval_returns"]) == 1
+    from bench.learning.peer import iteration_plan
+    from experts.recipes import load_recipes
+
+    iterations, total = iteration_plan(2048, load_recipes()["Swimmer-v5"].algorithm_kwargs["n_steps"] * 4)
+    assert record["timesteps"] == (iterations + 1) * (total // iterations)  # the agent took the steps planned
+    assert len(record["eval_returns"]) == 1
     assert record["curve"]["timesteps"][-1] == record["timesteps"]  # its training curve, as a learner's
 
 

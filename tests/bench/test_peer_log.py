@@ -13,7 +13,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from bench.learning.curves import downsampled_progress
-from bench.learning.peer import TrueReturnLog
+from bench.learning.peer import TrueReturnLog, iteration_plan
 
 
 def _monitored(seed: int) -> gym.Env:
@@ -41,3 +41,15 @@ def test_rows_every_interval_with_the_monitors_mean_return(tmp_path: Path) -> No
     curve = downsampled_progress(tmp_path / "logs")  # what the grid keeps of it
     assert curve["timesteps"][-1] == 210.0
     assert curve["rollout/ep_rew_mean"][-1] == float(rows[-1]["rollout/ep_rew_mean"])
+
+
+@pytest.mark.parametrize(("rollout", "steps"), [(512, 505_344), (8192, 516_096)])
+def test_the_peer_plans_whole_rollouts_near_the_learner_s_steps(rollout: int, steps: int) -> None:
+    """imitation trains the agent once per iteration and once more for its initial comparisons, each round
+    rounded up to whole rollouts: the plan makes every round whole rollouts, together within one rollout
+    per round of the learner's 500k (HalfCheetah-v5's rollouts of 512; Hopper-v5's 2,048 x 4 steps)."""
+    iterations, total = iteration_plan(500_000, rollout)
+    per_round = total // iterations
+    assert iterations == 20 and total % iterations == 0 and per_round % rollout == 0
+    assert (iterations + 1) * per_round == steps
+    assert abs(steps - 500_000) <= (iterations + 1) * rollout / 2
