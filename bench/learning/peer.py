@@ -40,9 +40,9 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 LOG_EVERY = 2048
+"""Env steps between rows of the peer's ``progress.csv`` (the learner's default ``--log-interval``)."""
 ITERATION_STEPS = 25_000
 """About how many agent steps each of imitation's iterations trains (20 at the grid's 500k)."""
-"""Env steps between rows of the peer's ``progress.csv`` (the learner's default ``--log-interval``)."""
 
 
 class TrueReturnLog(VecEnvWrapper):
