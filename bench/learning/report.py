@@ -163,13 +163,13 @@ def distinct_runs(group: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return kept
 
 
-def true_iqm(true: dict[str, Any], row: dict[str, Any]) -> float:
-    """The true reward's IQM over the seeds ``row`` has (a config run on seeds 0-2 against the true
+def iqm_on_seeds_of(reference: dict[str, Any], row: dict[str, Any]) -> float:
+    """``reference``'s IQM over the seeds ``row`` has (a config run on seeds 0-2 against the true
     reward's 0-2, not its 0-3), or over all of its runs where it has none of them."""
     seeds = set(row.get("seeds", ()))
-    returns = [value for seed, value in true.get("by_seed", ()) if seed in seeds]
-    if not returns or len(returns) == len(true.get("by_seed", ())):
-        return float(true["iqm"])
+    returns = [value for seed, value in reference.get("by_seed", ()) if seed in seeds]
+    if not returns or len(returns) == len(reference.get("by_seed", ())):
+        return float(reference["iqm"])
     return iqm_with_interval(returns)[0]
 
 
@@ -177,7 +177,7 @@ def _ratio(row: dict[str, Any], true: dict[str, Any] | None) -> float | None:
     """``row``'s IQM over the true reward's on the same seeds (None without a positive one)."""
     if not true:
         return None
-    reference = true_iqm(true, row)
+    reference = iqm_on_seeds_of(true, row)
     return row["iqm"] / reference if reference > 0 else None
 
 
@@ -275,7 +275,8 @@ def without_shift(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
             if base == config:
                 continue
             shifted = configs.get(base)
-            same_seeds = None if shifted is None else true_iqm(shifted, row)  # with the shift, on this row's seeds
+            # with the shift, on this row's seeds
+            same_seeds = None if shifted is None else iqm_on_seeds_of(shifted, row)
             kept = "-" if same_seeds is None or same_seeds <= 0 else f"{row['iqm'] / same_seeds:.2f}"
             with_it = "not recorded" if shifted is None else _with_ratio(shifted, true)
             lines.append(f"| {env} | {base} | {with_it} | {_with_ratio(row, true)} | {kept} |")

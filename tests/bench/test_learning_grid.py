@@ -321,11 +321,11 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     assert any("the slowest 0.50x (Hopper-v5 mix)" in line for line in lines), lines
     del table["Hopper-v5"]
     # against the true reward on the seeds the config has: a fourth true seed does not move a three-seed ratio
-    from bench.learning.report import true_iqm
+    from bench.learning.report import iqm_on_seeds_of
 
     table["HalfCheetah-v5"]["true"] = {**row(2000, 4), "by_seed": [(0, 1000.0), (1, 1000.0), (2, 1000.0), (3, 5000.0)]}
-    assert true_iqm(table["HalfCheetah-v5"]["true"], row(900, 3)) == 1000.0
-    assert true_iqm(table["HalfCheetah-v5"]["true"], row(900, 4)) == 2000.0  # all its seeds: its own IQM
+    assert iqm_on_seeds_of(table["HalfCheetah-v5"]["true"], row(900, 3)) == 1000.0
+    assert iqm_on_seeds_of(table["HalfCheetah-v5"]["true"], row(900, 4)) == 2000.0  # all its seeds: its own IQM
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in targets(
         table  # type: ignore[arg-type]
     )
