@@ -6,8 +6,8 @@ numpy ``predict_few`` on the same rows, each through the mask-sliced weights (to
 every unit with the masks multiplied in (as before, ``forward`` and ``_every_unit_numpy``),
 alternating in rounds so that all see the same machine, and the whole per-step ``JointReward``
 call as the agent makes it (its means over masks and rows as sums over counts, today's, and through
-``ndarray.mean``, before). Six types, four masks, 3 x 128 (the defaults), HalfCheetah's 17 + 6
-features.
+``ndarray.mean``, before), and, as a bound, the models over a whole PPO rollout's rows at once. Six
+types, four masks, 3 x 128 (the defaults), HalfCheetah's 17 + 6 features.
 
 Run:  python -m bench.scoring   (writes bench/results/scoring.md)
 """
@@ -26,6 +26,8 @@ import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results" / "scoring.md"
 BATCHES = (1, 4, 8, 16, 64, 256)
+ROLLOUT_STEPS = 2048
+"""Steps per env of a PPO rollout (SB3's default ``n_steps``, Hopper-v5's learner)."""
 
 
 def per_call_ms(call: Callable[[], object], seconds: float) -> float:
@@ -134,6 +136,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     np.testing.assert_array_equal(scored_with(ndarray_mean), scored_with(default_mean_over))  # bit for bit
 
+    # The bound of scoring a PPO rollout at its end (2,048 steps of 4 envs) instead of step by step: the models
+    # over all its rows at once (through torch, in chunks of 2,048 rows), per step, bookkeeping left out.
+    rollout_obs = rng.standard_normal((ROLLOUT_STEPS * 4, obs_dim))
+    rollout_act = rng.standard_normal((ROLLOUT_STEPS * 4, act_dim))
+
+    def rollout_models() -> object:
+        return [
+            snapshot.predict(rollout_obs[i : i + 2048], rollout_act[i : i + 2048])
+            for i in range(0, len(rollout_obs), 2048)
+        ]
+
     times: dict[str, list[float]] = {}
     for _ in range(args.rounds):
         for b, x in features.items():
@@ -145,6 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         times.setdefault("joint/mean", []).append(per_call_ms(joint_step(default_few_rows, ndarray_mean), args.seconds))
         times.setdefault("joint/numpy", []).append(per_call_ms(joint_step(default_few_rows, default_mean_over),
                                                                args.seconds))  # fmt: skip
+        times.setdefault("joint/rollout", []).append(per_call_ms(rollout_models, args.seconds) / ROLLOUT_STEPS)
     median = {k: statistics.median(v) for k, v in times.items()}
     lines = [
         "# Per-step reward scoring: torch against numpy",
@@ -169,6 +183,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"`ndarray.mean`, {median['joint/numpy']:.3f} ms now, numpy with sums over counts (`mean_over`; "
         f"{median['joint/numpy'] / median['joint/torch']:.2f}x torch's, "
         f"{median['joint/numpy'] / median['joint/mean']:.2f}x `ndarray.mean`'s).",
+        "",
+        "Scored at the rollout's end instead (PPO's 2,048 steps of 4 envs, 8,192 rows through the models at once, "
+        f"in torch): {median['joint/rollout']:.3f} ms of the models' work per step, bookkeeping left out, "
+        f"{median['joint/rollout'] / median['joint/numpy']:.2f}x the per-step call's whole time: the models' "
+        "multiply-adds, not the calls' overhead, are most of a step's scoring.",
         *(["", args.note] if args.note else []),
         "",
     ]

@@ -371,6 +371,14 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
         lines.append(f"learner steps/s >= {SPEED_TARGET}x plain PPO in every learned cell (of {len(paired)} with a "
                      f"true-reward cell in the same sitting): {_verdict(worst >= SPEED_TARGET)}, the slowest "
                      f"{_ratio_text(worst, SPEED_TARGET)}x ({env} {config}).")  # fmt: skip
+        # Where PPO runs another recipe (SB3's defaults on Hopper-v5: a 64 x 64 policy whose step costs a third of the
+        # grid's), the learner's fixed cost weighs more: the grid's own environments are shown apart as well.
+        in_grid = [(env, config, ratio) for env, config, ratio in paired if env in GRID_ENVS]
+        if in_grid and len(in_grid) < len(paired):
+            env, config, worst = min(in_grid, key=lambda x: x[2])
+            lines.append(f"the same in the grid's environments ({' and '.join(GRID_ENVS)}; {len(in_grid)} cells): "
+                         f"{_verdict(worst >= SPEED_TARGET)}, the slowest {_ratio_text(worst, SPEED_TARGET)}x "
+                         f"({env} {config}).")  # fmt: skip
     return lines
 
 

@@ -319,6 +319,17 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     assert not any(line.startswith("Hopper-v5: best single") for line in lines)
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in lines
     assert any("the slowest 0.50x (Hopper-v5 mix)" in line for line in lines), lines
+    assert not any(line.startswith("the same in the grid's environments") for line in lines)  # none paired there
+    table["HalfCheetah-v5"]["mix"] = {**row(800, 3), "speed_ratios": [0.85, 0.79]}
+    lines = targets(table)  # type: ignore[arg-type]
+    assert any("every learned cell (of 3 with a" in line and "the slowest 0.50x (Hopper-v5 mix)" in line
+               for line in lines), lines  # fmt: skip
+    assert ("the same in the grid's environments (HalfCheetah-v5 and Walker2d-v5; 2 cells): **missed**, the slowest "
+            "0.79x (HalfCheetah-v5 mix).") in lines  # fmt: skip
+    table["HalfCheetah-v5"]["mix"] = {**row(800, 3), "speed_ratios": [0.85, 0.81]}
+    assert ("the same in the grid's environments (HalfCheetah-v5 and Walker2d-v5; 2 cells): **met**, the slowest "
+            "0.81x (HalfCheetah-v5 mix).") in targets(table)  # type: ignore[arg-type]  # fmt: skip
+    table["HalfCheetah-v5"]["mix"] = row(800, 3)
     del table["Hopper-v5"]
     # against the true reward on the seeds the config has: a fourth true seed does not move a three-seed ratio
     from bench.learning.report import iqm_on_seeds_of
