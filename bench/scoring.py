@@ -28,6 +28,8 @@ RESULTS = Path(__file__).resolve().parent / "results" / "scoring.md"
 BATCHES = (1, 4, 8, 16, 64, 256)
 ROLLOUT_STEPS = 2048
 """Steps per env of a PPO rollout (SB3's default ``n_steps``, Hopper-v5's learner)."""
+ROLLOUT_CHUNK = 2048
+"""Rows per torch call when a rollout is scored at once (8,192 rows in one call would hold ~60 MB a layer)."""
 
 
 def per_call_ms(call: Callable[[], object], seconds: float) -> float:
@@ -138,13 +140,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # The bound of scoring a PPO rollout at its end (2,048 steps of 4 envs) instead of step by step: the models
     # over all its rows at once (through torch, in chunks of 2,048 rows), per step, bookkeeping left out.
-    rollout_obs = rng.standard_normal((ROLLOUT_STEPS * 4, obs_dim))
-    rollout_act = rng.standard_normal((ROLLOUT_STEPS * 4, act_dim))
+    rollout_obs = rng.standard_normal((ROLLOUT_STEPS * len(step_obs), obs_dim))
+    rollout_act = rng.standard_normal((ROLLOUT_STEPS * len(step_obs), act_dim))
 
     def rollout_models() -> object:
         return [
-            snapshot.predict(rollout_obs[i : i + 2048], rollout_act[i : i + 2048])
-            for i in range(0, len(rollout_obs), 2048)
+            snapshot.predict(rollout_obs[i : i + ROLLOUT_CHUNK], rollout_act[i : i + ROLLOUT_CHUNK])
+            for i in range(0, len(rollout_obs), ROLLOUT_CHUNK)
         ]
 
     times: dict[str, list[float]] = {}

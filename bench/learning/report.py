@@ -367,19 +367,21 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
     paired = [(env, config, ratio) for env, configs in table.items() for config, row in configs.items()
               if config != "true" for ratio in row["speed_ratios"]]  # fmt: skip
     if paired:
-        env, config, worst = min(paired, key=lambda x: x[2])
         lines.append(f"learner steps/s >= {SPEED_TARGET}x plain PPO in every learned cell (of {len(paired)} with a "
-                     f"true-reward cell in the same sitting): {_verdict(worst >= SPEED_TARGET)}, the slowest "
-                     f"{_ratio_text(worst, SPEED_TARGET)}x ({env} {config}).")  # fmt: skip
+                     f"true-reward cell in the same sitting): {_slowest(paired)}.")  # fmt: skip
         # Where PPO runs another recipe (SB3's defaults on Hopper-v5: a 64 x 64 policy whose step costs a third of the
         # grid's), the learner's fixed cost weighs more: the grid's own environments are shown apart as well.
         in_grid = [(env, config, ratio) for env, config, ratio in paired if env in GRID_ENVS]
         if in_grid and len(in_grid) < len(paired):
-            env, config, worst = min(in_grid, key=lambda x: x[2])
             lines.append(f"the same in the grid's environments ({' and '.join(GRID_ENVS)}; {len(in_grid)} cells): "
-                         f"{_verdict(worst >= SPEED_TARGET)}, the slowest {_ratio_text(worst, SPEED_TARGET)}x "
-                         f"({env} {config}).")  # fmt: skip
+                         f"{_slowest(in_grid)}.")  # fmt: skip
     return lines
+
+
+def _slowest(paired: Sequence[tuple[str, str, float]]) -> str:
+    """The speed target's verdict on ``(env, config, ratio)`` cells: met or missed, and the slowest."""
+    env, config, worst = min(paired, key=lambda x: x[2])
+    return f"{_verdict(worst >= SPEED_TARGET)}, the slowest {_ratio_text(worst, SPEED_TARGET)}x ({env} {config})"
 
 
 def plot(records: list[dict[str, Any]], out: Path) -> None:
