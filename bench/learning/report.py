@@ -298,9 +298,14 @@ def _cpu_text(cpu: dict[str, float]) -> str:
     return text
 
 
-def _so_far(rows: Sequence[dict[str, Any]], complete: bool = True) -> str:
-    """The note " (so far)", unless every row has the grid's seeds and the set of configs is ``complete``."""
-    return "" if complete and all(len(r["seeds"]) >= FULL_SEEDS for r in rows) else " (so far)"
+def _so_far(rows: dict[str, dict[str, Any]], missing: Sequence[str] = ()) -> str:
+    """The note " (so far: ...)" naming the types with no cells yet and the rows with fewer than the grid's seeds
+    (any of which could still move the verdict), or nothing when none are."""
+    parts = [f"no cells of {', '.join(missing)}"] if missing else []
+    for name, row in rows.items():
+        if len(row["seeds"]) < FULL_SEEDS:
+            parts.append(f"{name} on {len(row['seeds'])} seed{'s' if len(row['seeds']) != 1 else ''}")
+    return f" (so far: {'; '.join(parts)})" if parts else ""
 
 
 def _ratio_text(ratio: float, bar: float) -> str:
@@ -327,7 +332,7 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
         # The best single type however it ran (with the clip or without): the mix's bar is the higher one, among
         # the rows with the most seeds (a row of one seed has no interval: it would set a bar of its one run).
         singles = {c: row for c, row in configs.items() if single_type(c)}
-        complete = {single_type(c) for c in singles} == set(SINGLE_TYPES)
+        missing = [t for t in SINGLE_TYPES if t not in {single_type(c) for c in singles}]
         mixes = {c: configs[c] for c in MIX_CONFIGS if c in configs}
         if singles:
             enough = min(FULL_SEEDS, max(len(row["seeds"]) for row in singles.values()))
@@ -341,23 +346,24 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
                              f"{eligible[best]['iqm']:.0f}) on {seeds} seed{'s' if seeds != 1 else ''}, fewer than "
                              f"{enough}: not the bar yet.")  # fmt: skip
             ratio = _ratio(singles[best], true) or 0.0
-            note = _so_far([true, *singles.values()], complete=complete)
+            note = _so_far({"true": true, **singles}, missing)
             lines.append(f"{env}: best single type ({best}) >= 0.8x the true reward's IQM: {_verdict(ratio >= 0.8)}, "
                          f"{_ratio_text(ratio, 0.8)}x{note}.")  # fmt: skip
             low, high = singles[best]["ci"]
             bar = singles[best]["iqm"] - (high - low) / 2
             for name, mix in mixes.items():
-                note = _so_far([mix, *singles.values()], complete=complete)
+                note = _so_far({name: mix, **singles}, missing)
                 lines.append(f"{env}: {name} >= best single minus its CI half-width ({bar:.0f}): "
                              f"{_verdict(mix['iqm'] >= bar)}, {mix['iqm']:.0f}{note}.")  # fmt: skip
         for name, mix in mixes.items():
-            near_true.append((env, name, _ratio(mix, true) or 0.0, _so_far([true, mix])))
+            near_true.append((env, name, _ratio(mix, true) or 0.0, _so_far({"true": true, name: mix})))
         for name in (c for c in configs if single_type(c) == "comparison"):
             if "peer" in configs:
                 ours, peer = configs[name], configs["peer"]
                 label = "comparison-only" + ("" if name == "comparison" else f" ({name})")
+                note = _so_far({name: ours, "peer": peer})
                 lines.append(f"{env}: {label} >= the peer: {_verdict(ours['iqm'] >= peer['iqm'])}, "
-                             f"{ours['iqm']:.0f} against {peer['iqm']:.0f}{_so_far([ours, peer])}.")  # fmt: skip
+                             f"{ours['iqm']:.0f} against {peer['iqm']:.0f}{note}.")  # fmt: skip
     for name in MIX_CONFIGS:
         ratios = [(env, ratio, note) for env, mix, ratio, note in near_true if mix == name]
         if ratios:

@@ -270,11 +270,11 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     table = {"HalfCheetah-v5": {"true": row(1000, 3), "comparison": row(850, 3, (700, 1000)), "peer": row(900, 3),
                                 "mix": row(800, 3)}}  # fmt: skip
     lines = targets(table)  # type: ignore[arg-type]
-    # "so far": five of the six single types have no cells yet
-    assert (
-        "HalfCheetah-v5: best single type (comparison) >= 0.8x the true reward's IQM: **met**, 0.85x (so far)." in lines
-    )
-    assert "HalfCheetah-v5: mix >= best single minus its CI half-width (700): **met**, 800 (so far)." in lines
+    # "so far", and why: five of the six single types have no cells yet
+    so_far = " (so far: no cells of rating, demonstration, correction, description, descriptive_preference)."
+    best = "best single type (comparison) >= 0.8x the true reward's IQM"
+    assert f"HalfCheetah-v5: {best}: **met**, 0.85x{so_far}" in lines
+    assert f"HalfCheetah-v5: mix >= best single minus its CI half-width (700): **met**, 800{so_far}" in lines
     assert "HalfCheetah-v5: comparison-only >= the peer: **missed**, 850 against 900." in lines
     assert "mix >= 0.9x the true reward in at least one environment: **missed**, 0.80x in HalfCheetah-v5." in lines
     # a type that ran with the clip of before H9g is still a single type: the mix's bar is the best however it ran;
@@ -282,7 +282,7 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     table["HalfCheetah-v5"] |= {"description+clip": row(950, 3, (900, 1000)), "comparison+clip": row(950, 3),
                                 "mix_before_h9g": row(600, 3), "comparison+noties": row(2000, 3)}  # fmt: skip
     lines = targets(table)  # type: ignore[arg-type]
-    so_far = " (so far)."
+    so_far = " (so far: no cells of rating, demonstration, correction, descriptive_preference)."
     best, bar = "best single type (description+clip) >= 0.8x", "best single minus its CI half-width (900)"
     assert f"HalfCheetah-v5: {best} the true reward's IQM: **met**, 0.95x{so_far}" in lines
     assert f"HalfCheetah-v5: mix >= {bar}: **missed**, 800{so_far}" in lines
@@ -293,7 +293,7 @@ def test_speeds_pair_within_a_sitting_and_targets_say_met_missed_or_so_far() -> 
     # a single type with fewer seeds than the best is not the bar yet, and says so
     table["HalfCheetah-v5"]["description"] = row(1200, 1)
     lines = targets(table)  # type: ignore[arg-type]
-    assert f"HalfCheetah-v5: mix >= {bar}: **missed**, 800{so_far}" in lines
+    assert f"HalfCheetah-v5: mix >= {bar}: **missed**, 800{so_far[:-2]}; description on 1 seed)." in lines
     assert "HalfCheetah-v5: description is above description+clip (1200 against 950) on 1 seed, fewer than 3: not " \
            "the bar yet." in lines  # fmt: skip
     for name in ("description", "description+clip", "comparison+clip", "mix_before_h9g", "comparison+noties"):
