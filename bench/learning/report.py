@@ -288,7 +288,11 @@ def _with_ratio(row: dict[str, Any], true: dict[str, Any] | None) -> str:
     seeds = len(row["seeds"])
     low, high = row["ci"]
     ci = f" [{low:.0f}, {high:.0f}]" if seeds > 1 else ""
-    return f"{row['iqm']:.0f}{ci} ({seeds} seed{'s' if seeds != 1 else ''}{ratio})"
+    return f"{row['iqm']:.0f}{ci} ({_seeds_text(seeds)}{ratio})"
+
+
+def _seeds_text(seeds: int) -> str:
+    return f"{seeds} seed{'s' if seeds != 1 else ''}"
 
 
 def _cpu_text(cpu: dict[str, float]) -> str:
@@ -304,7 +308,7 @@ def _so_far(rows: dict[str, dict[str, Any]], missing: Sequence[str] = ()) -> str
     parts = [f"no cells of {', '.join(missing)}"] if missing else []
     for name, row in rows.items():
         if len(row["seeds"]) < FULL_SEEDS:
-            parts.append(f"{name} on {len(row['seeds'])} seed{'s' if len(row['seeds']) != 1 else ''}")
+            parts.append(f"{name} on {_seeds_text(len(row['seeds']))}")
     return f" (so far: {'; '.join(parts)})" if parts else ""
 
 
@@ -332,7 +336,8 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
         # The best single type however it ran (with the clip or without): the mix's bar is the higher one, among
         # the rows with the most seeds (a row of one seed has no interval: it would set a bar of its one run).
         singles = {c: row for c, row in configs.items() if single_type(c)}
-        missing = [t for t in SINGLE_TYPES if t not in {single_type(c) for c in singles}]
+        covered = {single_type(c) for c in singles}
+        missing = [t for t in SINGLE_TYPES if t not in covered]
         mixes = {c: configs[c] for c in MIX_CONFIGS if c in configs}
         if singles:
             enough = min(FULL_SEEDS, max(len(row["seeds"]) for row in singles.values()))
@@ -341,9 +346,8 @@ def targets(table: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
             fewer = sorted((c for c in singles if c not in eligible and singles[c]["iqm"] > eligible[best]["iqm"]),
                            key=lambda c: -singles[c]["iqm"])  # fmt: skip
             for name in fewer:
-                seeds = len(singles[name]["seeds"])
                 lines.append(f"{env}: {name} is above {best} ({singles[name]['iqm']:.0f} against "
-                             f"{eligible[best]['iqm']:.0f}) on {seeds} seed{'s' if seeds != 1 else ''}, fewer than "
+                             f"{eligible[best]['iqm']:.0f}) on {_seeds_text(len(singles[name]['seeds']))}, fewer than "
                              f"{enough}: not the bar yet.")  # fmt: skip
             ratio = _ratio(singles[best], true) or 0.0
             note = _so_far({"true": true, **singles}, missing)
